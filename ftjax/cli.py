@@ -1,0 +1,43 @@
+"""The `ftjax` command: one entry point, one module per subcommand in `ftjax.commands`.
+
+Each command module defines `register(subparsers)`, which adds its parser and sets `func(args) -> int`.
+User-facing errors (`ftjax.errors.FtjaxError`) are printed as one message and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ftjax.errors import FtjaxError
+
+#: subcommand modules under ftjax.commands, in help order
+COMMANDS = ["map_rays", "map", "simulate", "bag_info", "features", "dataset"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ftjax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"ftjax.commands.{name}")
+        except ModuleNotFoundError as e:  # a command whose module is not present in this build
+            if e.name != f"ftjax.commands.{name}":
+                raise
+            continue
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except FtjaxError as e:
+        print(f"ftjax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
