@@ -1,0 +1,363 @@
+"""The integrate driver: rays in order -> batches -> jitted updates, with allocate / grow-and-redo.
+
+Per chunk of rays (host, vectorised numpy around a few jitted calls):
+  1. filter the rays (`filters.filter_rays`, jitted) and key their endpoints (`keys.point_to_key_np`);
+  2. find the blocks the walks can touch by walking every ray at *block* resolution (`batched.block_walk`),
+     plus the sample and secondary-sample blocks; allocate the missing ones (doubling the block capacity when
+     needed, logged and counted) and build the chunk's compressed `LookupGrid`;
+  3. per batch, dispatch the device ops of the ordering (`batched`: one `miss_op` per walk-length group and
+     one `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word;
+  4. read the error words once per chunk. If op i failed (a visit in a block the block walk did not predict,
+     which only happens where the two walks disagree at a block corner, or a walk overflow), ops < i are
+     applied and ops >= i changed nothing: allocate what is missing (or enlarge the step bucket) and redo from
+     op i. Nothing is ever dropped silently.
+
+Walk lengths are known on the host (`walk_steps_needed_np`), so rays are grouped into power-of-two step
+buckets (M) and each miss op gets a static [N, M] shape with N from a small set of buckets; the number of
+distinct shapes compiled is counted in MapStats.compiles and logged.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ftjax.errors import CapacityError, InputError
+
+from . import batched as B
+from .blocks import LookupGrid, blocks_of_keys, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, \
+    unpack_block_keys
+from .rays import RayBatch
+from .state import VoxelMap, grow_capacity, with_index
+
+log = logging.getLogger("ftjax.mapping")
+
+ORDERINGS = ("batched", "exact")
+DEFAULT_BATCH = {"batched": 4096, "exact": 4096}
+CHUNK_RAYS = 1 << 15          # rays filtered / block-walked / allocated together
+VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
+MIN_STEPS = 16
+MIN_ROWS = 256
+
+_SEEN_SIGNATURES: set = set()
+
+
+def _count_compile(stats_acc: dict, *signature) -> None:
+    if signature not in _SEEN_SIGNATURES:
+        _SEEN_SIGNATURES.add(signature)
+        stats_acc["compiles"] = stats_acc.get("compiles", 0) + 1
+        log.info("compiling %s", signature[0] if len(signature) < 2 else signature)
+
+
+@partial(jax.jit, static_argnames=("params",))
+def _filter(origins, samples, params):
+    from .filters import filter_rays
+
+    f = filter_rays(origins, samples, params)
+    return f.start, f.end, f.valid, f.clipped_end
+
+
+@partial(jax.jit, static_argnames=("params", "max_steps"), donate_argnames=("layers",))
+def _exact_op(layers, err, last_exit, start, end, key_start, key_end, ray_valid, clipped_end, has_hit, intensity,
+              sec_key, sec_range, has_sec, grid, params, max_steps):
+    from .exact import apply_exact
+    from .filters import FilteredRays
+    from .walk import walk_rays
+
+    C = layers.occ.shape[0]
+    bd = int(params.block_dim)
+    w = walk_rays(start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin,
+                  ~clipped_end, ray_valid, params.region_dim)
+    rows, found = lookup_rows(w.keys, grid, bd, C)
+    rows_h, found_h = lookup_rows(key_end, grid, bd, C)
+    rows_s, found_s = lookup_rows(sec_key, grid, bd, C)
+    miss = jnp.any(w.valid & ~found) | jnp.any(has_hit & ~found_h)
+    if params.secondary:
+        miss = miss | jnp.any(has_sec & ~found_s)
+    bits = jnp.where(miss, int(B.MapError.MISSING_BLOCK), 0) | \
+        jnp.where(jnp.any(w.overflow), int(B.MapError.WALK_OVERFLOW), 0)
+    err_out = (err | bits).astype(jnp.int32)
+    ok = err_out == 0
+    filt = FilteredRays(start=start, end=end, valid=ray_valid & ok, clipped_end=clipped_end,
+                        clipped_start=jnp.zeros_like(clipped_end))
+    visit_idx = jnp.where(w.valid & ok, rows, -1)
+    sample_idx = jnp.where(has_hit & ok, rows_h, -1)
+    sec_idx = jnp.where(has_sec & ok, rows_s, -1)
+    layers, le = apply_exact(layers, filt, w, visit_idx, key_end, sample_idx, intensity,
+                             has_sec.astype(jnp.uint8), sec_idx, sec_range, last_exit, params)
+    return layers, err_out, jnp.where(ok, le, last_exit)
+
+
+class _Chunk:
+    """Host arrays of one chunk of rays after filtering and keying (rows = the chunk's rays, in order)."""
+
+    def __init__(self, rays: RayBatch, params):
+        from .keys import point_to_key_np
+
+        n = len(rays)
+        npad = next_pow2(n, 1024)
+        o = np.zeros((npad, 3))
+        s = np.zeros((npad, 3))
+        o[:n], s[:n] = rays.origins, rays.samples
+        start, end, valid, clipped = (np.asarray(a) for a in _filter(o, s, params))
+        self.n = n
+        finite = np.all(np.isfinite(rays.origins), axis=1) & np.all(np.isfinite(rays.samples), axis=1)
+        self.start, self.end = start[:n], end[:n]
+        self.ks, vs = point_to_key_np(self.start, params)
+        self.ke, ve = point_to_key_np(self.end, params)
+        self.valid = valid[:n] & vs & ve
+        self.clipped = clipped[:n] & self.valid
+        self.has_hit = self.valid & ~self.clipped
+        self.intensity = rays.intensity
+        self.n_nonfinite = int((~finite).sum())
+        self.n_outside = int((finite & ~self.valid).sum())
+        self.n_clipped = int(self.clipped.sum())
+        self.steps = np.where(self.valid, np.abs(self.ke.astype(np.int64) - self.ks).sum(axis=1) + 1, 0)
+        # secondary samples: at the voxel of the original (unclipped) secondary point, range of the original ray
+        sec = (rays.return_number > 0) & finite if params.secondary else np.zeros(n, bool)
+        self.sec_key, vsec = point_to_key_np(np.where(finite[:, None], rays.samples, 0.0), params)
+        sec &= vsec
+        if params.clip_box is not None:
+            lo, hi = np.asarray(params.clip_box[:3]), np.asarray(params.clip_box[3:])
+            sec &= np.all((rays.samples >= lo) & (rays.samples <= hi), axis=1)
+        self.has_sec = sec
+        d = np.where(finite[:, None], rays.samples - rays.origins, 0.0)
+        self.sec_range = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
+
+
+def _chunk_blocks(ch: _Chunk, params, acc: dict) -> np.ndarray:
+    """Unique packed keys of every block the chunk's rays may touch (block-resolution walk + samples)."""
+    bd = int(params.block_dim)
+    shift = bd.bit_length() - 1
+    parts = []
+    idx = np.nonzero(ch.valid)[0]
+    if len(idx):
+        bks = ch.ks[idx] >> shift
+        bke = ch.ke[idx] >> shift
+        bsteps = np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1
+        mb = next_pow2(int(bsteps.max()), 4)
+        npad = next_pow2(len(idx), 1024)
+        pad = lambda a, fill=0: np.concatenate([a, np.full((npad - len(a),) + a.shape[1:], fill, a.dtype)])
+        _count_compile(acc, "block_walk", npad, mb)
+        keys, valid, _ = B.block_walk(pad(ch.start[idx]), pad(ch.end[idx]), pad(bks), pad(bke),
+                                      pad(np.ones(len(idx), bool), False), params.resolution * bd, mb,
+                                      params.region_dim)
+        keys, valid = np.asarray(keys), np.asarray(valid)
+        parts.append(pack_block_coords(keys[valid]))
+        parts.append(pack_block_coords(ch.ke[idx] >> shift))
+    if ch.has_sec.any():
+        parts.append(pack_block_coords(ch.sec_key[ch.has_sec] >> shift))
+    if not parts:
+        return np.zeros(0, np.int64)
+    return np.unique(np.concatenate(parts))
+
+
+class _Driver:
+    def __init__(self, m: VoxelMap, ordering: str, batch_size: int):
+        self.m = m
+        self.p = m.params
+        self.ordering = ordering
+        self.bs = batch_size
+        self.acc: dict = {}
+        self.layers = m.layers
+        self.index = m.index
+        self.last_exit = m.last_exit
+        self.grid = None
+        self.grid_host = None
+        self.chunk_keys = np.zeros(0, np.int64)
+
+    # ---- allocation -------------------------------------------------------------------------------------
+    def ensure_blocks(self, packed: np.ndarray) -> None:
+        """Allocate the blocks in `packed` (unique int64) that are missing, growing capacity as needed."""
+        missing = self.index.missing(packed)
+        if len(missing):
+            need = self.index.n_blocks + len(missing)
+            if need > self.index.capacity:
+                cap = next_pow2(need, 2 * self.index.capacity)
+                mm = grow_capacity(self.current_map(), cap)
+                self.layers, self.index = mm.layers, mm.index
+                self.acc["block_growths"] = self.acc.get("block_growths", 0) + 1
+            self.index = self.index.add(missing)
+        self.chunk_keys = np.union1d(self.chunk_keys, packed)
+        coords = unpack_block_keys(self.chunk_keys)
+        g = build_lookup_grid(coords, self.index.lookup(self.chunk_keys))
+        self.grid_host = g
+        self.grid = tuple(jnp.asarray(a) for a in g.device_args())
+
+    def current_map(self) -> VoxelMap:
+        return with_index(self.m, self.index, self.layers).replace(last_exit=self.last_exit)
+
+    # ---- op planning --------------------------------------------------------------------------------------
+    def plan_batch(self, ch: _Chunk, b0: int, b1: int) -> list:
+        rows = np.arange(b0, b1)
+        if self.ordering == "exact":
+            ms = next_pow2(int(ch.steps[rows].max(initial=1)), MIN_STEPS)
+            return [("exact", rows, ms)]
+        ops = []
+        vrows = rows[ch.valid[rows]]
+        if len(vrows):
+            bucket = np.maximum(MIN_STEPS, 1 << np.ceil(np.log2(np.maximum(ch.steps[vrows], 1))).astype(np.int64))
+            for mb in np.unique(bucket):
+                g = vrows[bucket == mb]
+                nmax = max(MIN_ROWS, VISIT_BUDGET // int(mb))
+                for s0 in range(0, len(g), nmax):
+                    ops.append(("miss", g[s0:s0 + nmax], int(mb), b0))
+        ops.append(("hit", rows, 0, b0))
+        return ops
+
+    # ---- op execution -------------------------------------------------------------------------------------
+    def run_op(self, ch: _Chunk, op, err, entry):
+        kind, rows, ms = op[0], op[1], op[2]
+        L = self.layers
+        C = L.occ.shape[0]
+        p = self.p
+        if kind == "miss":
+            n = next_pow2(len(rows), MIN_ROWS)
+            pad = _padder(n)
+            pos = rows - op[3]
+            _count_compile(self.acc, "miss_op", C, n, ms, entry.shape[0], self.grid_host.axis_table.shape[0],
+                           self.grid_host.grid.shape[0], p)
+            occ, miss, trav, entry, err = B.miss_op(
+                L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err,
+                pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
+                pad(ch.valid[rows], False), pad(ch.clipped[rows], False),
+                pad(pos.astype(np.int32), entry.shape[0]), self.grid, params=p, max_steps=ms)
+            self.layers = L.replace(occ=occ, miss=miss, trav=trav)
+            return err, entry
+        if kind == "hit":
+            h = entry.shape[0]
+            pad = _padder(h)
+            _count_compile(self.acc, "hit_op", C, h, self.grid_host.axis_table.shape[0],
+                           self.grid_host.grid.shape[0], p)
+            self.layers, err = B.hit_op(
+                L, err, pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ke[rows]), pad(ch.has_hit[rows], False),
+                pad(ch.intensity[rows]), entry, pad(ch.sec_key[rows]), pad(ch.sec_range[rows]),
+                pad(ch.has_sec[rows], False), self.grid, params=p)
+            return err, entry
+        # exact
+        n = next_pow2(len(rows), MIN_ROWS)
+        pad = _padder(n)
+        _count_compile(self.acc, "exact_op", C, n, ms, self.grid_host.axis_table.shape[0],
+                       self.grid_host.grid.shape[0], p)
+        self.layers, err, self.last_exit = _exact_op(
+            L, err, self.last_exit, pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
+            pad(ch.valid[rows], False), pad(ch.clipped[rows], False), pad(ch.has_hit[rows], False),
+            pad(ch.intensity[rows]), pad(ch.sec_key[rows]), pad(ch.sec_range[rows]), pad(ch.has_sec[rows], False),
+            self.grid, params=p, max_steps=ms)
+        return err, entry
+
+    def fix(self, ch: _Chunk, op, bits: int):
+        """Make a failed op succeed on redo. Returns the (possibly modified) op."""
+        kind, rows, ms = op[0], op[1], op[2]
+        p = self.p
+        self.acc["redos"] = self.acc.get("redos", 0) + 1
+        if bits & B.MapError.WALK_OVERFLOW:
+            log.warning("walk overflow with max_steps=%d; redoing with %d", ms, 2 * ms)
+            return (kind, rows, 2 * ms) + tuple(op[3:])
+        if bits & B.MapError.MISSING_BLOCK:
+            shift = int(p.block_dim).bit_length() - 1
+            parts = [ch.ke[rows][ch.has_hit[rows]] >> shift, ch.sec_key[rows][ch.has_sec[rows]] >> shift]
+            if kind in ("miss", "exact"):
+                n = next_pow2(len(rows), MIN_ROWS)
+                pad = _padder(n)
+                keys, mask = B.missing_visits(pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]),
+                                              pad(ch.ke[rows]), pad(ch.valid[rows], False),
+                                              pad(ch.clipped[rows], False), self.grid,
+                                              self.layers.occ.shape[0], params=p, max_steps=ms)
+                keys, mask = np.asarray(keys), np.asarray(mask)
+                parts.append(keys[mask] >> shift)
+            packed = np.unique(pack_block_coords(np.concatenate(parts)))
+            log.info("redo: %d block(s) the block walk did not predict", len(self.index.missing(packed)))
+            self.ensure_blocks(packed)
+            return op
+        raise CapacityError(f"mapping update failed with error bits {B.MapError(bits)!r}")
+
+
+def _padder(n: int):
+    def pad(a, fill=0):
+        a = np.asarray(a)
+        if len(a) == n:
+            return a
+        return np.concatenate([a, np.full((n - len(a),) + a.shape[1:], fill, a.dtype)])
+    return pad
+
+
+def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size: int | None = None,
+              progress: bool = False) -> VoxelMap:
+    """Integrate rays (in order) into the map; returns the new map (the old one's buffers are donated).
+
+    ordering: 'batched' (GPU-like: per batch all misses, then all hits grouped by voxel; the fast default) or
+      'exact' (OHM's CPU order, ray by ray; bit-exact with OHM, much slower).
+    batch_size: rays per batch (the unit of the batched semantics; default 4096, ohmpop's CPU batch).
+    progress: show a tqdm bar.
+    Rays that are NaN/Inf, outside the clip box or with a null key are dropped and counted in m.stats.
+    """
+    if ordering not in ORDERINGS:
+        raise InputError(f"unknown mapping ordering {ordering!r}; choose one of {', '.join(ORDERINGS)}")
+    if not isinstance(rays, RayBatch):
+        raise InputError(f"integrate needs a ftjax.mapping.rays.RayBatch, got {type(rays).__name__}")
+    n = len(rays)
+    bs = int(batch_size or DEFAULT_BATCH[ordering])
+    if bs <= 0:
+        raise InputError(f"batch_size must be positive, got {batch_size}")
+    if n == 0:
+        return m
+    drv = _Driver(m, ordering, bs)
+    stats = dict(rays_in=n, rays_integrated=0, rejected_nonfinite=0, rejected_outside=0, clipped=0, secondary=0,
+                 batches=0)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, unit="ray", desc=f"mapping ({ordering})")
+    t0 = time.perf_counter()
+    chunk = max(CHUNK_RAYS // bs, 1) * bs
+    for c0 in range(0, n, chunk):
+        ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p)
+        stats["rays_integrated"] += int(ch.valid.sum())
+        stats["rejected_nonfinite"] += ch.n_nonfinite
+        stats["rejected_outside"] += ch.n_outside
+        stats["clipped"] += ch.n_clipped
+        stats["secondary"] += int(ch.has_sec.sum())
+        drv.chunk_keys = np.zeros(0, np.int64)
+        drv.ensure_blocks(_chunk_blocks(ch, drv.p, drv.acc))
+        batches = [drv.plan_batch(ch, b0, min(ch.n, b0 + bs)) for b0 in range(0, ch.n, bs)]
+        stats["batches"] += len(batches)
+        ops = [op for b in batches for op in b]
+        ops_batch = [i for i, b in enumerate(batches) for _ in b]
+        # entry[b]: batch b's per-ray sample-voxel entry ranges, filled by its miss ops and read by its hit op
+        # (kept across a redo, because the miss ops before a failed op were applied and are not re-run)
+        entries: dict = {}
+        i = 0
+        err = jnp.asarray(0, jnp.int32)
+        while i < len(ops):
+            errs = []
+            for j in range(i, len(ops)):
+                b = ops_batch[j]
+                if b not in entries:
+                    entries[b] = jnp.zeros(next_pow2(len(batches[b][-1][1]), MIN_ROWS), jnp.float64)
+                err, entries[b] = drv.run_op(ch, ops[j], err, entries[b])
+                errs.append(err)
+            got = np.asarray(jax.device_get(errs))
+            bad = np.nonzero(got)[0]
+            if len(bad) == 0:
+                break
+            first = i + int(bad[0])
+            ops[first] = drv.fix(ch, ops[first], int(got[bad[0]]))
+            i = first
+            err = jnp.asarray(0, jnp.int32)
+        if bar is not None:
+            bar.update(ch.n)
+    if bar is not None:
+        bar.close()
+    dt = time.perf_counter() - t0
+    acc = drv.acc
+    stats.update(block_growths=acc.get("block_growths", 0), redos=acc.get("redos", 0),
+                 compiles=acc.get("compiles", 0))
+    log.info("integrated %d rays (%s) in %.2f s: %s", n, ordering, dt, stats)
+    out = drv.current_map()
+    return out.replace(stats=m.stats.add(**stats))
+

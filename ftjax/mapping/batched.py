@@ -1,0 +1,324 @@
+"""The `batched` ordering (GPU-like, `spec/mapping.md` §2.5, §9): per batch, all misses, then all hits.
+
+A batch is applied by a few jitted device ops that the host driver (`api.py`) chains:
+
+1. `miss_op` once per walk-length group of the batch's rays (static [N, M] shapes from buckets). It walks the
+   rays (`walk.walk_rays`), maps every visit to a layer row through the batch's `LookupGrid`, and applies the
+   misses against the pre-batch state, fully parallel: `occ = max(vmin, (occ == inf ? 0 : occ) + Σ δ)` with
+   δ from `rules.miss_increment`, `miss += Σ is_miss`, `trav += Σ chord`. Misses never change S, μ or n, so
+   running the groups one after another is the same as one fused miss phase. The scatter-add starts from the
+   stored value and adds the increments in ray order, so a voxel that is only missed in a batch gets exactly
+   the sequential (OHM CPU) value.
+2. `hit_op` once per batch: the batch's samples sorted by sample voxel (stable, so ray order within a voxel).
+   Every sample's *prior* state (mean, covariance, intensity statistics, count) is computed in closed form from
+   segmented exclusive prefix sums in voxel-local float64 coordinates:
+     mean        mu_k = m0 + Σ_{j<k} (z_j - m0) / c_k                  (unquantised inside the group)
+     covariance  c_k P_k = Q0 + Σ_{j<k} c_j/(c_j+1) d_j d_jᵀ,  d_j = z_j - mu_j, Q0 = c0 P0 (or the seed)
+     intensity   I_k = I0 + Σ_{j<k} (i_j - I0) / c_k,   c_k cov_k = E0 + Σ_{j<k} (I_j - i_j)²/(c_j+1)
+   with c_k = c0 + k (c0 = 0 after a re-initialisation, which can only fire at a group's first sample; see
+   below). The NDT-TM hit/miss rule is then evaluated for every sample at once with its own prior covariance
+   (one closed-form 3x3 Cholesky per sample), and the group's final state comes from applying OHM's exact
+   per-sample rules (`rules.cov_hit`, `intensity_on_hit`, the mean update) to the group's *last* sample with
+   its prior state. A voxel hit once in a batch therefore gets exactly OHM's CPU result; for several hits the
+   only differences are the unquantised mean within the group (as OHM's GPU kernel 2) and float rounding.
+   Occupancy: `min(vmax, base + h + h + ...)` by an in-order scatter-add. Secondary samples: the same
+   prior-state construction for Welford (a Chan merge: M2_k = M2_0 + Σy² - (Σy)²/n_k, y = r - mean0) and
+   OHM's exact `secondary_add` for the last sample of each voxel.
+
+Sample-voxel traversal: `|z - s| - entry`, where entry is the ray's true entry range into its sample voxel
+(the exit of its last walked voxel; the start voxel's exit for a two-voxel ray with exclude-origin; 0 when start
+and sample share a voxel). This is the clean version of OHM's stale `last_exit_range` quirk (§4.3), which the
+`exact` ordering keeps.
+
+Limitation (documented, spec §9): re-initialisation is evaluated only at a group's first sample. After one hit
+the occupancy is at least vmin + h, above the re-initialisation threshold whenever h > reinit_value - vmin
+(hit_prob > 0.65 with the defaults); with smaller hit probabilities a mid-group re-initialisation is missed.
+
+Error bits (`MapError`) are sticky: an op that receives a non-zero error, or detects one (a visit whose block is
+not in the lookup grid, a walk that needs more than M steps), changes nothing and passes the bits on, so the
+host can check once per batch (or chunk) and redo from the first failed op.
+"""
+from __future__ import annotations
+
+import enum
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import rules
+from .blocks import lookup_rows
+from .keys import voxel_centre
+from .layers import Layers
+from .params import MapParams, fdiv, no_fma
+from .walk import walk_rays
+
+F32 = jnp.float32
+F64 = jnp.float64
+U32 = jnp.uint32
+
+
+class MapError(enum.IntFlag):
+    NONE = 0
+    MISSING_BLOCK = 1      # a visit / sample falls in a block that is not allocated (or not in the grid)
+    WALK_OVERFLOW = 2      # a ray needs more visit slots than the op's max_steps
+
+
+def _ray_length(start, end):
+    d = end - start
+    l2 = no_fma(d[..., 0] * d[..., 0]) + no_fma(d[..., 1] * d[..., 1])
+    return jnp.sqrt(l2 + no_fma(d[..., 2] * d[..., 2]))
+
+
+def _start_exit(start, end, key_start, params: MapParams):
+    """Exit range of the start voxel along the ray (m), for rays whose walk visited nothing."""
+    c = voxel_centre(key_start, params)
+    d = end - start
+    length = _ray_length(start, end)
+    half = 0.5 * params.resolution
+    bound = jnp.where(d < 0, c - half, c + half)
+    t = jnp.where(d != 0, fdiv((bound - start) * length[:, None], jnp.where(d != 0, d, 1.0)), jnp.inf)
+    return jnp.clip(jnp.min(t, axis=-1), 0.0, length)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 1. miss phase
+# ----------------------------------------------------------------------------------------------------------------
+@partial(jax.jit, static_argnames=("params", "max_steps"), donate_argnames=("occ", "miss", "trav", "entry"))
+def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key_start, key_end, ray_valid,
+            clipped_end, batch_pos, grid, params: MapParams, max_steps: int):
+    """Walk one group of rays and apply their misses (order-free) against the current state.
+
+    occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
+    entry: [H] float64 per batch position, the entry range of each ray's sample voxel (donated, written at
+      batch_pos). err: [] int32 sticky MapError bits.
+    start, end: [N, 3] float64 (filtered rays); key_start, key_end: [N, 3] int32; ray_valid, clipped_end: [N]
+    bool; batch_pos: [N] int32 (H for padding). grid: LookupGrid.device_args().
+    Returns (occ, miss, trav, entry, err).
+    """
+    C = occ.shape[0]
+    bd = int(params.block_dim)
+    w = walk_rays(start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin,
+                  ~clipped_end, ray_valid, params.region_dim)
+    rows, found = lookup_rows(w.keys, grid, bd, C)
+    bits = jnp.where(jnp.any(w.valid & ~found), int(MapError.MISSING_BLOCK), 0)
+    bits = bits | jnp.where(jnp.any(w.overflow), int(MapError.WALK_OVERFLOW), 0)
+    err_out = (err | bits).astype(jnp.int32)
+    ok = err_out == 0
+    rows = jnp.where(w.valid & ok, rows, C)
+    g = jnp.minimum(rows, C - 1)
+
+    o = occ[g]
+    if params.ndt:
+        mean_pos = rules.mean_decode(mean_coord[g], params.resolution) + voxel_centre(w.keys, params)
+        delta, is_miss = rules.miss_increment(o, cov[g], mean_pos, count[g], start[:, None, :], end[:, None, :],
+                                              params)
+    else:
+        delta = jnp.full(o.shape, params.miss_value, F32)
+        is_miss = jnp.ones(o.shape, bool)
+    occ = occ.at[rows].set(jnp.where(o == jnp.inf, F32(0.0), o), mode="drop")
+    occ = occ.at[rows].add(delta, mode="drop")
+    occ = occ.at[rows].set(jnp.maximum(occ[g], params.vmin), mode="drop")
+    if params.ndt_tm:
+        miss = miss.at[rows].add(is_miss.astype(U32), mode="drop")
+    if params.traversal:
+        trav = trav.at[rows].add((w.exit - w.enter).astype(F32), mode="drop")
+
+    # entry range of the sample voxel: exit of the last walked voxel (the walk excludes the sample voxel of an
+    # unclipped ray), else the start voxel's exit when exclude-origin skipped it, else 0 (same voxel).
+    n = w.n_visits
+    last = jnp.take_along_axis(w.exit, jnp.maximum(n - 1, 0)[:, None], axis=1)[:, 0]
+    same = jnp.all(key_start == key_end, axis=-1)
+    fallback = jnp.where(same, 0.0, _start_exit(start, end, key_start, params))
+    ent = jnp.where(n > 0, last, fallback)
+    entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(ent, mode="drop")
+    return occ, miss, trav, entry, err_out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 2. hit phase
+# ----------------------------------------------------------------------------------------------------------------
+def _segments(keys, active):
+    """keys [H] sorted (inactive rows last). Returns (first, last, seg_start, k) per row."""
+    h = keys.shape[0]
+    idx = jnp.arange(h, dtype=jnp.int32)
+    prev = jnp.concatenate([jnp.full((1,), -1, keys.dtype), keys[:-1]])
+    nxt = jnp.concatenate([keys[1:], jnp.full((1,), -1, keys.dtype)])
+    first = keys != prev
+    last = active & (keys != nxt)
+    seg_start = jax.lax.cummax(jnp.where(first, idx, 0), axis=0)
+    return first & active, last, seg_start, idx - seg_start
+
+
+def _seg_excl(x, seg_start):
+    """Segmented exclusive prefix sum along axis 0 (float64): Σ_{j<k in the same segment} x_j."""
+    cs = jnp.cumsum(x, axis=0)
+    ex = cs - x
+    return ex - ex[seg_start]
+
+
+def _outer6(d):
+    """d [..., 3] -> d dᵀ packed (P00, P10, P11, P20, P21, P22)."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return jnp.stack([x * x, y * x, y * y, z * x, z * y, z * z], axis=-1)
+
+
+def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry, params: MapParams) -> Layers:
+    C = L.occ.shape[0]
+    res = params.resolution
+    skey = jnp.where(has_hit & ok, rows_h, C)
+    order = jnp.argsort(skey, stable=True)
+    sk = skey[order]
+    active = sk < C
+    first, last, seg_start, k = _segments(sk, active)
+    r = jnp.minimum(sk, C - 1)
+    st, en, ke = start[order], end[order], key_end[order]
+    kf = k.astype(F64)
+
+    v0 = L.occ[r]
+    n0 = L.count[r]
+    coord0 = L.mean_coord[r]
+    centre = voxel_centre(ke, params)
+    z = en - centre                                              # voxel-local sample, f64
+    m0 = rules.mean_decode(coord0, res)
+    reset = (n0 == 0) | ((v0 < params.reinit_value) & (n0 >= params.reinit_count)) if params.ndt else \
+        jnp.zeros(n0.shape, bool)
+    c0 = jnp.where(reset, 0, n0).astype(F64)
+    ck = c0 + kf                                                 # effective count before sample k
+    inv_ck = fdiv(1.0, jnp.maximum(ck, 1.0))
+    later = k > 0
+
+    # occupancy: base (inf -> 0) then + h per sample in ray order, clamp once (monotone: same as per step)
+    base = jnp.where(v0 == jnp.inf, F32(0.0), v0)
+    hrow = jnp.where(active, sk, C)
+    occ = L.occ.at[hrow].set(base, mode="drop")
+    occ = occ.at[hrow].add(jnp.full(base.shape, params.hit_value, F32), mode="drop")
+    occ = occ.at[hrow].set(jnp.minimum(occ[r], params.vmax), mode="drop")
+    v_prior = jnp.where(later, jnp.minimum(base + kf.astype(F32) * params.hit_value, params.vmax), v0)
+    n_prior = jnp.where(later, ck, n0.astype(F64)).astype(U32)
+
+    # mean prior (unquantised inside the group)
+    y = z - m0
+    mu = m0 + jnp.where(later[:, None], no_fma(_seg_excl(y, seg_start) * inv_ck[:, None]), 0.0)
+    mean_pos_prior = mu + centre
+
+    lrow = jnp.where(last, sk, C)
+    out = {}
+    if params.ndt:
+        S0 = L.cov[r]
+        d = z - mu
+        wgt = fdiv(ck, ck + 1.0)
+        Dx = _seg_excl(_outer6(d) * wgt[:, None], seg_start)
+        seed = float(params.cov_seed) ** 2
+        seedP = jnp.asarray([seed, 0.0, seed, 0.0, 0.0, seed], F64)
+        Q0 = jnp.where((c0 == 0)[:, None], seedP, c0[:, None] * rules.packed_from_factor(S0.astype(F64)))
+        P = (Q0 + Dx) * inv_ck[:, None]
+        S_prior = jnp.where(later[:, None], rules.cholesky_packed(P).astype(F32), S0)
+        S_new, _, _ = rules.cov_hit(S_prior, v_prior, en, mean_pos_prior, n_prior, params)
+        out["cov"] = L.cov.at[lrow].set(S_new, mode="drop")
+        if params.ndt_tm:
+            reset_hm = reset | (v0 == jnp.inf)
+            zero = jnp.zeros(n0.shape, U32)
+            hi, mi = rules.hit_miss_on_hit(zero, zero, S_prior, v_prior, mean_pos_prior, n_prior, st, en, params)
+            hsum = _seg_excl(hi.astype(F64), seg_start) + hi
+            msum = _seg_excl(mi.astype(F64), seg_start) + mi
+            h_new = jnp.where(reset_hm, 0, L.hit[r]) + hsum.astype(U32)
+            m_new = jnp.where(reset_hm, 0, L.miss[r]) + msum.astype(U32)
+            out["hit"] = L.hit.at[lrow].set(h_new, mode="drop")
+            out["miss"] = L.miss.at[lrow].set(m_new, mode="drop")
+            # intensity prior
+            it = intensity[order].astype(F64)
+            I0 = L.imean[r].astype(F64)
+            Ik = I0 + jnp.where(later, _seg_excl(it - I0, seg_start) * inv_ck, 0.0)
+            dl = Ik - it
+            term = jnp.where((k == 0) & (c0 == 0), 0.0, fdiv(dl * dl, ck + 1.0))
+            E0 = jnp.where(c0 == 0, float(params.init_intensity_cov), c0 * L.icov[r].astype(F64))
+            ic_prior = jnp.where(later, ((E0 + _seg_excl(term, seg_start)) * inv_ck).astype(F32), L.icov[r])
+            im_prior = jnp.where(later, Ik.astype(F32), L.imean[r])
+            im, ic = rules.intensity_on_hit(im_prior, ic_prior, v_prior, intensity[order], n_prior, params)
+            out["imean"] = L.imean.at[lrow].set(im, mode="drop")
+            out["icov"] = L.icov.at[lrow].set(ic, mode="drop")
+
+    # mean: OHM's per-sample update applied to the last sample from its (unquantised) prior mean
+    wl = fdiv(1.0, ck + 1.0)
+    mu_new = mu + no_fma((z - mu) * wl[:, None])
+    out["mean_coord"] = L.mean_coord.at[lrow].set(rules.mean_encode(mu_new, res), mode="drop")
+    out["count"] = L.count.at[lrow].set((ck + 1.0).astype(U32), mode="drop")
+    if params.traversal:
+        tr = (_ray_length(st, en) - entry[order]).astype(F32)
+        out["trav"] = L.trav.at[hrow].add(tr, mode="drop")
+    return L.replace(occ=occ, **out)
+
+
+def _secondaries(L: Layers, ok, rows_s, has_sec, rng) -> Layers:
+    C = L.occ.shape[0]
+    skey = jnp.where(has_sec & ok, rows_s, C)
+    order = jnp.argsort(skey, stable=True)
+    sk = skey[order]
+    active = sk < C
+    _, last, seg_start, k = _segments(sk, active)
+    r = jnp.minimum(sk, C - 1)
+    rr = jnp.minimum(rng[order], (65535 - 1) / 1000.0)
+    n0 = L.sec_count[r].astype(F64)
+    q0 = L.sec_range_q[r]
+    mean0 = fdiv(q0.astype(F64), 1000.0)
+    m20 = L.sec_m2[r]
+    later = k > 0
+    nk = n0 + k.astype(F64)
+    inv = fdiv(1.0, jnp.maximum(nk, 1.0))
+    y = rr - mean0
+    sy = _seg_excl(y, seg_start)
+    syy = _seg_excl(y * y, seg_start)
+    mean_k = mean0 + sy * inv
+    m2_k = jnp.where(later, (m20.astype(F64) + syy - sy * sy * inv).astype(F32), m20)
+    q_prior = jnp.where(later, mean_k * 1000.0, q0.astype(F64))
+    c_prior = jnp.where(later, nk, n0).astype(U32)
+    m2, q, cnt = rules.secondary_add(m2_k, q_prior, c_prior, rr)
+    lrow = jnp.where(last, sk, C)
+    return L.replace(sec_m2=L.sec_m2.at[lrow].set(m2, mode="drop"),
+                     sec_range_q=L.sec_range_q.at[lrow].set(q, mode="drop"),
+                     sec_count=L.sec_count.at[lrow].set(cnt, mode="drop"))
+
+
+@partial(jax.jit, static_argnames=("params",), donate_argnames=("layers",))
+def hit_op(layers: Layers, err, start, end, key_end, has_hit, intensity, entry, sec_key, sec_range, has_sec, grid,
+           params: MapParams):
+    """All hits (and secondary samples) of one batch, grouped by voxel. Shapes: [H] rows in batch (ray) order:
+    start, end [H, 3] float64; key_end, sec_key [H, 3] int32; has_hit, has_sec [H] bool; intensity [H] float32;
+    entry [H] float64 (from miss_op); sec_range [H] float64. Returns (layers, err)."""
+    C = layers.occ.shape[0]
+    bd = int(params.block_dim)
+    rows_h, found_h = lookup_rows(key_end, grid, bd, C)
+    rows_s, found_s = lookup_rows(sec_key, grid, bd, C)
+    bad = jnp.any(has_hit & ~found_h)
+    if params.secondary:
+        bad = bad | jnp.any(has_sec & ~found_s)
+    err_out = (err | jnp.where(bad, int(MapError.MISSING_BLOCK), 0)).astype(jnp.int32)
+    ok = err_out == 0
+    layers = _hits(layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry, params)
+    if params.secondary:
+        layers = _secondaries(layers, ok, rows_s, has_sec, sec_range)
+    return layers, err_out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# helpers for the driver
+# ----------------------------------------------------------------------------------------------------------------
+@partial(jax.jit, static_argnames=("resolution", "max_steps", "region_dim"))
+def block_walk(start, end, bkey_start, bkey_end, ray_valid, resolution: float, max_steps: int, region_dim: int):
+    """The blocks each ray passes, by walking at block resolution.
+    Returns (keys [N, M, 3] int32, valid [N, M] bool, overflow [N] bool)."""
+    w = walk_rays(start, end, bkey_start, bkey_end, resolution, max_steps, False, False, ray_valid, region_dim)
+    return w.keys, w.valid, w.overflow
+
+
+@partial(jax.jit, static_argnames=("params", "max_steps"))
+def missing_visits(start, end, key_start, key_end, ray_valid, clipped_end, grid, C, params: MapParams,
+                   max_steps: int):
+    """Fallback after a MISSING_BLOCK error: the voxel keys [N, M, 3] of visits whose block is not in the grid,
+    with a mask [N, M] (rare: only where the block-resolution walk and the voxel walk disagree in a corner)."""
+    w = walk_rays(start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin,
+                  ~clipped_end, ray_valid, params.region_dim)
+    _, found = lookup_rows(w.keys, grid, int(params.block_dim), C)
+    return w.keys, w.valid & ~found
