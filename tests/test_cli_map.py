@@ -22,48 +22,65 @@ def read_csv(path) -> dict:
     return {tuple(int(v) for v in r[:3]): r[3:] for r in data}
 
 
-def f32_logit(p):
-    return np.float32(np.log(p / (1 - p)))
+# All mapping runs of the default tests use one parameter set (ohmpop defaults + exclude-origin) and the exact
+# ordering, so that they share the mapper's compiled functions (each MapParams value compiles anew).
+EXACT = ["--exclude-origin", "--ordering", "exact", "--no-progress"]
 
 
 def test_map_rays_one_ray_known_values(tmp_path, capsys):
     rays = tmp_path / "r.txt"
     rays.write_text("0.05 0.05 0.05 0.55 0.05 0.05 10 0\n")
     out = tmp_path / "v.csv"
-    assert main(["map-rays", str(rays), "--out", str(out), "--no-progress"]) == 0
+    assert main(["map-rays", str(rays), "--out", str(out)] + EXACT) == 0
     assert "1 integrated" in capsys.readouterr().out
     vox = read_csv(out)
     occ = {k: v[0] for k, v in vox.items()}
     miss, hit = np.float32(-0.200670779), np.float32(2.19722438)  # spec/mapping.md §2.2 (OHM Map.Miss/Hit)
-    assert set(occ) == {(i, 0, 0) for i in range(6)}
-    for i in range(5):
+    assert set(occ) == {(i, 0, 0) for i in range(1, 6)}  # exclude-origin: the start voxel is never touched
+    for i in range(1, 5):
         assert np.float32(occ[(i, 0, 0)]) == miss, i
     assert np.float32(occ[(5, 0, 0)]) == hit
     assert vox[(5, 0, 0)][2] == 1  # mean_count
-    # exclude-origin leaves the start voxel untouched; ray clipping turns the sample voxel into a miss
-    out2 = tmp_path / "v2.csv"
-    assert main(["map-rays", str(rays), "--out", str(out2), "--exclude-origin", "--ray-length-max", "0.3",
-                 "--no-progress"]) == 0
-    occ2 = {k: v[0] for k, v in read_csv(out2).items() if np.isfinite(v[0])}
-    assert set(occ2) == {(1, 0, 0), (2, 0, 0), (3, 0, 0)}
-    assert all(np.float32(v) == miss for v in occ2.values())
+    assert vox[(5, 0, 0)][13] == np.float32(10)  # int_mean
+
+
+def test_map_options_reach_the_map_params():
+    from ftjax.cli import build_parser
+    from ftjax.commands.map_rays import map_params
+
+    a = build_parser().parse_args(["map-rays", "r.txt", "--out", "v.csv"])
+    p = map_params(a)
+    assert (p.resolution, p.hit_prob, p.miss_prob, p.clamp_min, p.clamp_max) == (0.1, 0.9, 0.45, -2.0, 3.511)
+    assert (p.ndt, p.ndt_tm, p.traversal, p.secondary, p.exclude_origin, p.ray_length_max) == \
+        (True, True, True, True, False, 0.0)
+    assert a.ordering == "batched"
+    a = build_parser().parse_args(["map", "c.ply", "t.txt", "--out", "m", "--resolution", "0.2", "--hit-prob", "0.7",
+                                   "--miss-prob", "0.4", "--clamp", "-3", "10", "--ray-length-max", "5",
+                                   "--exclude-origin", "--ordering", "exact"])
+    p = map_params(a)
+    assert (p.resolution, p.hit_prob, p.miss_prob, p.clamp_min, p.clamp_max, p.ray_length_max, p.exclude_origin) \
+        == (0.2, 0.7, 0.4, -3.0, 10.0, 5.0, True)
+    assert a.ordering == "exact" and a.traj_txt == "t.txt"
 
 
 def _scene(tmp_path, n=120, seed=5):
-    """A sensor driving along x, points on a ground plane and a wall, some dual returns."""
+    """A sensor 0.5 m above a ground patch, driving along x, some dual returns. Rays are kept short (< 16
+    voxels walked) so that every default test shares the mapper's smallest step bucket (one compilation)."""
     rng = np.random.default_rng(seed)
     traj = tmp_path / "traj.txt"
     tt = np.array([10.0, 11.0, 12.0, 14.0])
-    pos = np.stack([tt - 10, 0.5 * (tt - 10), np.full(4, 1.0)], 1)
+    pos = np.stack([0.2 * (tt - 10), 0.1 * (tt - 10), np.full(4, 0.5)], 1)
     traj.write_text("%time x y z\n" + "".join(f"{t:.17g} {x:.17g} {y:.17g} {z:.17g}\n"
                                               for t, (x, y, z) in zip(tt, pos)))
     t = np.sort(rng.uniform(9.5, 14.0, n))  # some points before the trajectory starts: rejected, counted
-    xyz = np.stack([rng.uniform(-1, 5, n), rng.uniform(-2, 2, n), rng.uniform(-0.05, 0.05, n)], 1)
+    below = np.stack([np.interp(t, tt, pos[:, k]) for k in range(2)], 1)
+    xyz = np.stack([below[:, 0] + rng.uniform(-0.35, 0.35, n), below[:, 1] + rng.uniform(-0.25, 0.25, n),
+                    rng.uniform(-0.05, 0.05, n)], 1)
     rn = np.zeros(n, np.uint8)
     sec = rng.choice(np.arange(1, n), 10, replace=False)
     rn[sec] = 1
     t[sec] = t[sec - 1]
-    xyz[sec] = xyz[sec - 1] + [0.0, 0.0, -0.6]
+    xyz[sec] = xyz[sec - 1] + [0.0, 0.0, -0.3]
     inten = rng.uniform(0, 100, n).astype(np.float32)
     ply = tmp_path / "cloud.ply"
     write_ply(ply, {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "time": t, "intensity": inten,
@@ -80,17 +97,16 @@ def test_map_ply_equals_map_rays_on_the_same_rays(tmp_path, capsys):
     assert n_out > 0
     out, csv_a = tmp_path / "m.map", tmp_path / "a.csv"
     assert main(["map", str(ply), str(traj), "--out", str(out), "--voxels-csv", str(csv_a), "--chunk", "32",
-                 "--ordering", "exact", "--no-progress"]) == 0
+                 "--ordering", "exact", "--no-progress"]) == 0  # exclude-origin comes from the return numbers
     summary = capsys.readouterr().out
     assert f"120 points, {len(rays)} rays, {n_out} rejected ({n_out} outside the trajectory's time span)" in summary
     assert "exclude-origin on" in summary  # return numbers present -> ohmpop's exclude-origin on every ray
     assert out.exists()
     rays_txt, csv_b = tmp_path / "r.txt", tmp_path / "b.csv"
     write_rays_txt(rays_txt, rays)
-    assert main(["map-rays", str(rays_txt), "--out", str(csv_b), "--exclude-origin", "--ordering", "exact",
-                 "--no-progress"]) == 0
+    assert main(["map-rays", str(rays_txt), "--out", str(csv_b)] + EXACT) == 0
     a, b = read_csv(csv_a), read_csv(csv_b)
-    assert a.keys() == b.keys() and len(a) > 50
+    assert a.keys() == b.keys() and len(a) > 30
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=str(k))
     # the saved map loads back to the same voxels
@@ -100,6 +116,7 @@ def test_map_ply_equals_map_rays_on_the_same_rays(tmp_path, capsys):
     assert csv_c.read_text() == csv_a.read_text()
 
 
+@pytest.mark.heavy  # a second parameter set / ordering: compiles the batched mapper (tens of seconds on CPU)
 def test_map_batched_ordering_runs_with_small_chunks(tmp_path, capsys):
     ply, traj, rays, _ = _scene(tmp_path, seed=8)
     out = tmp_path / "m.map"
@@ -107,6 +124,7 @@ def test_map_batched_ordering_runs_with_small_chunks(tmp_path, capsys):
     assert f"{len(rays)} rays" in capsys.readouterr().out
 
 
+@pytest.mark.heavy  # 5243 rays in exact order: ~2 min on a loaded 2-core CPU
 def test_map_rays_golden_exact(shared, tmp_path):
     """The golden OHM scenario (parameter set A: ohmpop defaults, 5 m clip, exclude-origin) through the CLI."""
     rays = shared("data", "ohm_golden", "rays.txt")
@@ -188,20 +206,25 @@ def test_map_dispatches_a_bag(tmp_path, capsys):
             w.write_odometry("/odom", k * 10**9, "odom", "lidar", [0.5 * k, 0.0, 1.0], [0, 0, 0, 1])
         for k in range(1, 4):
             n = 40
-            pts = {"x": rng.uniform(-3, 3, n).astype(np.float32), "y": rng.uniform(-3, 3, n).astype(np.float32),
-                   "z": np.full(n, -1.0, np.float32), "intensity": rng.uniform(0, 50, n).astype(np.float32)}
+            pts = {"x": rng.uniform(-0.4, 0.4, n).astype(np.float32),
+                   "y": rng.uniform(-0.4, 0.4, n).astype(np.float32),
+                   "z": np.full(n, -0.45, np.float32), "intensity": rng.uniform(0, 50, n).astype(np.float32)}
             w.write_pointcloud2("/points", k * 10**9, "lidar", pts)
     out, csv_a = tmp_path / "bag.map", tmp_path / "a.csv"
-    assert main(["map", str(bag), "--out", str(out), "--voxels-csv", str(csv_a), "--odom-topic", "/odom",
-                 "--chunk", "50", "--ordering", "exact", "--no-progress"]) == 0
+    ply = tmp_path / "v.ply"
+    assert main(["map", str(bag), "--out", str(out), "--voxels-csv", str(csv_a), "--voxels-ply", str(ply),
+                 "--odom-topic", "/odom", "--chunk", "50"] + EXACT) == 0
     summary = capsys.readouterr().out
-    assert "120 points, 120 rays, 0 rejected" in summary and "exclude-origin off" in summary
+    assert "120 points, 120 rays, 0 rejected" in summary and "exclude-origin on" in summary
     # the same rays, taken from the bag reader directly, through map-rays
     rays = BagSource(bag, odom_topic="/odom").all_rays()
     rays_txt, csv_b = tmp_path / "r.txt", tmp_path / "b.csv"
     write_rays_txt(rays_txt, rays)
-    assert main(["map-rays", str(rays_txt), "--out", str(csv_b), "--ordering", "exact", "--no-progress"]) == 0
+    assert main(["map-rays", str(rays_txt), "--out", str(csv_b)] + EXACT) == 0
     assert csv_a.read_text() == csv_b.read_text()
+    from ftjax.io.ply import read_ply
+    v = read_ply(ply)
+    assert len(v) == len(read_csv(csv_a)) and {"x", "y", "z", "gx", "occ"} <= set(v.dtype.names)
     assert "is a bag: pass a trajectory file as --trajectory" in _run_err(
         ["map", str(bag), str(tmp_path / "t.txt"), "--out", str(out)], capsys)
     assert "at most one pose source" in _run_err(

@@ -25,7 +25,7 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"{out}: exists and is not a folder; --out names the dataset folder")
     cfg = SyntheticConfig(resolution=args.resolution, duration=args.duration, size=tuple(args.size),
                           density=args.density, hl_fraction=args.hl_fraction, hl_error_rate=args.hl_error_rate,
-                          min_count=args.min_count, keep_unlabelled=args.keep_unlabelled,
+                          min_count=args.min_count, keep_unlabelled=args.keep_unlabelled, ray_stride=args.ray_stride,
                           lfe=SYNTHETIC_LFE.replace(min_update_interval=args.min_update_interval))
     folder = dataset_dir(out, cfg.resolution)
     if folder.is_dir() and any(folder.iterdir()) and not args.overwrite:
@@ -67,6 +67,8 @@ def register(subparsers) -> None:
                    help="export voxels with at least N samples (default 3, ForestTrav's FeatureExtractor)")
     p.add_argument("--min-update-interval", type=float, default=0.15, metavar="S",
                    help="LfE: at most one free (and one collision) event per S seconds (default 0.15)")
+    p.add_argument("--ray-stride", type=int, default=1, metavar="K",
+                   help="map every K-th simulated ray only, for quick sparse datasets (default 1: all)")
     p.add_argument("--keep-unlabelled", action="store_true",
                    help="also write voxels without any label (label -1), unlike the released lfe_hl files")
     p.add_argument("--overwrite", action="store_true", help="write into a dataset folder that already has files")

@@ -92,8 +92,9 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.input} is a bag: pass a trajectory file as --trajectory {args.traj_txt}")
     map_params(args)  # validate the options and outputs before reading any data
     check_output(args.out)
-    if args.voxels_csv:
-        check_output(args.voxels_csv)
+    for extra in (args.voxels_csv, args.voxels_ply):
+        if extra:
+            check_output(extra)
     src = _bag_source(args) if is_bag else _ply_source(args)
     if args.verbose:
         d = src.describe()
@@ -101,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
     # ohmpop sets exclude-origin on every ray whenever return numbers are in use (primary rays included)
     uses_rn = src.describe()["mapper"]["exclude_origin"] if is_bag else src.uses_return_numbers
     params = map_params(args, exclude_origin=bool(args.exclude_origin or uses_rn))
-    from ftjax.mapping import integrate, new_map, save_map, write_voxels_csv
+    from ftjax.mapping import integrate, new_map, save_map, write_voxels_csv, write_voxels_ply
 
     # the bag source shows its own bar over clouds; for a PLY the bar counts points
     bar = tqdm(total=len(src), unit="pt", disable=args.no_progress or is_bag, desc="map", file=sys.stderr,
@@ -123,6 +124,8 @@ def _run(args: argparse.Namespace) -> int:
     write_atomically(args.out, lambda p: save_map(m, p))
     if args.voxels_csv:
         write_atomically(args.voxels_csv, lambda p: write_voxels_csv(m, p))
+    if args.voxels_ply:
+        write_atomically(args.voxels_ply, lambda p: write_voxels_ply(m, p))
 
     st = m.stats
     c = _source_counts(src, is_bag)
@@ -134,7 +137,7 @@ def _run(args: argparse.Namespace) -> int:
     merged = f", {c['merged']} duplicate echoes merged" if c["merged"] else ""
     print(f"map: {c['points']} points, {n_rays} rays, {rejected} rejected{f' ({detail})' if detail else ''}{merged}, "
           f"{st.secondary} secondary, {voxel_count(m)} voxels -> {args.out}"
-          f"{' + ' + str(args.voxels_csv) if args.voxels_csv else ''}; exclude-origin "
+          f"{''.join(' + ' + str(x) for x in (args.voxels_csv, args.voxels_ply) if x)}; exclude-origin "
           f"{'on' if params.exclude_origin else 'off'}, {args.ordering}; {dt_map:.2f} s mapping, "
           f"{n_rays / max(dt_map, 1e-9):.0f} rays/s, {time.perf_counter() - t_start:.2f} s total")
     first_rej = getattr(getattr(src, "stats", None), "first_rejected", None)
@@ -153,6 +156,8 @@ def register(subparsers) -> None:
     p.add_argument("traj_txt", nargs="?", metavar="TRAJ_TXT", help="trajectory `time x y z [qx qy qz qw]` (PLY)")
     p.add_argument("--out", required=True, metavar="MAP", help="map file written with save_map")
     p.add_argument("--voxels-csv", metavar="VOXELS_CSV", help="also write every voxel's layers as CSV")
+    p.add_argument("--voxels-ply", metavar="VOXELS_PLY",
+                   help="also write every voxel as a PLY vertex (at its mean) with all layers as properties")
     b = p.add_argument_group("bag input")
     b.add_argument("--topic", help="PointCloud2 topic (default: the only one / the one named in the error)")
     b.add_argument("--odom-topic", metavar="T", help="nav_msgs/Odometry topic giving the sensor poses")

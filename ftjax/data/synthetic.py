@@ -45,6 +45,7 @@ class SyntheticConfig:
     density factor. hl_fraction: fraction of voxels that get a simulated hand label. hl_error_rate: probability a
     hand label is flipped. min_count: feature-export threshold (voxel mean count). keep_unlabelled: also write
     voxels with neither hand label nor LfE (label -1), which the released lfe_hl files do not contain.
+    ray_stride: map every k-th simulated ray only (1 = all; larger values make quick, sparser test datasets).
     """
 
     resolution: float = 0.1
@@ -55,6 +56,7 @@ class SyntheticConfig:
     hl_error_rate: float = 0.02
     min_count: int = 3
     keep_unlabelled: bool = False
+    ray_stride: int = 1
     lfe: LfeConfig = field(default_factory=lambda: SYNTHETIC_LFE)
 
     def __post_init__(self):
@@ -62,6 +64,8 @@ class SyntheticConfig:
             v = float(getattr(self, name))
             if not 0.0 <= v <= 1.0:
                 raise InputError(f"synthetic dataset: {name} = {v} must be in [0, 1]")
+        if int(self.ray_stride) < 1:
+            raise InputError(f"synthetic dataset: ray_stride must be >= 1, got {self.ray_stride}")
         if not (self.duration > 0 and self.resolution > 0):
             raise InputError("synthetic dataset: duration and resolution must be positive")
 
@@ -184,6 +188,12 @@ def build_scene(scene_id: int, seed: int, config: SyntheticConfig = SyntheticCon
     rec = simulate(world, path, config.duration, seed=sub)
     drv = rec.drive
     rays = recording_rays(rec)
+    if config.ray_stride > 1:
+        from ftjax.mapping.rays import RayBatch
+
+        k = int(config.ray_stride)
+        rays = RayBatch(rays.origins[::k], rays.samples[::k], rays.intensity[::k], rays.return_number[::k],
+                        None if rays.time is None else rays.time[::k])
     tm["simulate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     m = map_rays(rays, config.resolution)
@@ -261,17 +271,18 @@ def build_dataset(out_dir, n_scenes: int, seed: int = 0, config: SyntheticConfig
 
 
 def time_dataset_build(n_scenes: int = 1, seed: int = 0, duration: float = 20.0, size=(16.0, 16.0),
-                       out_dir=None) -> dict:
+                       out_dir=None, ray_stride: int = 1) -> dict:
     """Benchmark hook: build a small dataset and return timings (s) per stage and scene, plus voxel counts.
     Writes to a temporary folder unless out_dir is given."""
     import tempfile
 
-    cfg = SyntheticConfig(duration=duration, size=tuple(size))
+    cfg = SyntheticConfig(duration=duration, size=tuple(size), ray_stride=ray_stride)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         man = build_dataset(out_dir or tmp, n_scenes, seed, cfg)
         total = time.perf_counter() - t0
-    return {"n_scenes": n_scenes, "duration_s": duration, "size_m": list(size), "total_s": round(total, 3),
+    return {"n_scenes": n_scenes, "duration_s": duration, "size_m": list(size), "ray_stride": ray_stride,
+            "total_s": round(total, 3),
             "scenes": [{k: s[k] for k in ("id", "voxels", "labelled", "tr", "nte", "lfe_touched", "seconds")}
                        for s in man["scenes"]]}
 

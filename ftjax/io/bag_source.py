@@ -540,12 +540,31 @@ def _row_ids(a: np.ndarray) -> np.ndarray:
     return inv.reshape(-1)
 
 
+def _mix(h: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """One round of a 64-bit multiply-xorshift hash (wrapping uint64 arithmetic)."""
+    h = (h ^ v.astype(np.uint64)) * np.uint64(0x9E3779B97F4A7C15)
+    return h ^ (h >> np.uint64(29))
+
+
 def _dedupe(d: dict, idx: np.ndarray) -> np.ndarray:
-    """Indices (sorted, first occurrence kept) of the distinct echoes among idx: equal x y z, ring and time."""
-    cols = [d["xyz"][idx].view(np.int64)]
+    """Indices (sorted, first occurrence kept) of the distinct echoes among idx: equal x y z, ring and time.
+
+    Sort by a 64-bit hash of the key, then merge a point into its predecessor only when the full key is equal,
+    so a hash collision can at worst leave a duplicate, never merge two different echoes.
+    """
+    cols = [c for c in d["xyz"][idx].view(np.int64).T]
     if "ring" in d:
-        cols.append(d["ring"][idx].reshape(-1, 1))
-    cols.append(d["time"][idx].view(np.int64).reshape(-1, 1))
-    key = np.ascontiguousarray(np.concatenate(cols, axis=1))
-    _, first = np.unique(key.view([("", np.int64)] * key.shape[1]).reshape(-1), return_index=True)
-    return idx[np.sort(first)]
+        cols.append(d["ring"][idx])
+    cols.append(d["time"][idx].view(np.int64))
+    h = np.zeros(len(idx), np.uint64)
+    with np.errstate(over="ignore"):
+        for c in cols:
+            h = _mix(h, c.view(np.uint64) if c.dtype == np.int64 else c)
+    order = np.argsort(h, kind="stable")
+    dup = np.zeros(len(idx), bool)
+    same = h[order][1:] == h[order][:-1]
+    for c in cols:
+        cs = c[order]
+        same &= cs[1:] == cs[:-1]
+    dup[order[1:][same]] = True
+    return idx[~dup]

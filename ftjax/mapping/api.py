@@ -42,6 +42,7 @@ CHUNK_RAYS = 1 << 15          # rays filtered / block-walked / allocated togethe
 VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
 MIN_STEPS = 16
 MIN_ROWS = 256
+NDT_FRACTION = 8              # miss op: room for N*M/8 visits that need the NDT likelihood (grows on overflow)
 
 _SEEN_SIGNATURES: set = set()
 
@@ -205,7 +206,7 @@ class _Driver:
                 g = vrows[bucket == mb]
                 nmax = max(MIN_ROWS, VISIT_BUDGET // int(mb))
                 for s0 in range(0, len(g), nmax):
-                    ops.append(("miss", g[s0:s0 + nmax], int(mb), b0))
+                    ops.append(("miss", g[s0:s0 + nmax], int(mb), b0, NDT_FRACTION))
         ops.append(("hit", rows, 0, b0))
         return ops
 
@@ -219,13 +220,14 @@ class _Driver:
             n = next_pow2(len(rows), MIN_ROWS)
             pad = _padder(n)
             pos = rows - op[3]
-            _count_compile(self.acc, "miss_op", C, n, ms, entry.shape[0], self.grid_host.axis_table.shape[0],
+            k = max(MIN_ROWS, n * ms // op[4])
+            _count_compile(self.acc, "miss_op", C, n, ms, k, entry.shape[0], self.grid_host.axis_table.shape[0],
                            self.grid_host.grid.shape[0], p)
             occ, miss, trav, entry, err = B.miss_op(
                 L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err,
                 pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
                 pad(ch.valid[rows], False), pad(ch.clipped[rows], False),
-                pad(pos.astype(np.int32), entry.shape[0]), self.grid, params=p, max_steps=ms)
+                pad(pos.astype(np.int32), entry.shape[0]), self.grid, params=p, max_steps=ms, ndt_slots=k)
             self.layers = L.replace(occ=occ, miss=miss, trav=trav)
             return err, entry
         if kind == "hit":
@@ -255,6 +257,9 @@ class _Driver:
         kind, rows, ms = op[0], op[1], op[2]
         p = self.p
         self.acc["redos"] = self.acc.get("redos", 0) + 1
+        if bits & B.MapError.NDT_OVERFLOW:
+            log.info("NDT visit capacity 1/%d of the slots overflowed; redoing with room for all", op[4])
+            return op[:4] + (1,)
         if bits & B.MapError.WALK_OVERFLOW:
             log.warning("walk overflow with max_steps=%d; redoing with %d", ms, 2 * ms)
             return (kind, rows, 2 * ms) + tuple(op[3:])
@@ -353,6 +358,8 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
             bar.update(ch.n)
     if bar is not None:
         bar.close()
+    if ordering == "batched":
+        drv.layers = drv.layers.replace(occ=B.clamp_occupancy(drv.layers.occ, params=drv.p))
     dt = time.perf_counter() - t0
     acc = drv.acc
     stats.update(block_growths=acc.get("block_growths", 0), redos=acc.get("redos", 0),

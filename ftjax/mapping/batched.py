@@ -63,6 +63,7 @@ class MapError(enum.IntFlag):
     NONE = 0
     MISSING_BLOCK = 1      # a visit / sample falls in a block that is not allocated (or not in the grid)
     WALK_OVERFLOW = 2      # a ray needs more visit slots than the op's max_steps
+    NDT_OVERFLOW = 4       # more NDT-rule visits than the op's ndt_slots capacity
 
 
 def _ray_length(start, end):
@@ -85,9 +86,10 @@ def _start_exit(start, end, key_start, params: MapParams):
 # ----------------------------------------------------------------------------------------------------------------
 # 1. miss phase
 # ----------------------------------------------------------------------------------------------------------------
-@partial(jax.jit, static_argnames=("params", "max_steps"), donate_argnames=("occ", "miss", "trav", "entry"))
+@partial(jax.jit, static_argnames=("params", "max_steps", "ndt_slots"),
+         donate_argnames=("occ", "miss", "trav", "entry"))
 def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key_start, key_end, ray_valid,
-            clipped_end, batch_pos, grid, params: MapParams, max_steps: int):
+            clipped_end, batch_pos, grid, params: MapParams, max_steps: int, ndt_slots: int):
     """Walk one group of rays and apply their misses (order-free) against the current state.
 
     occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
@@ -95,6 +97,10 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
       batch_pos). err: [] int32 sticky MapError bits.
     start, end: [N, 3] float64 (filtered rays); key_start, key_end: [N, 3] int32; ray_valid, clipped_end: [N]
     bool; batch_pos: [N] int32 (H for padding). grid: LookupGrid.device_args().
+    ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
+      samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K.
+    Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
+    later gives the same value); `clamp_occupancy` / the hit op clamp before anything reads a value.
     Returns (occ, miss, trav, entry, err).
     """
     C = occ.shape[0]
@@ -102,24 +108,32 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
     w = walk_rays(start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin,
                   ~clipped_end, ray_valid, params.region_dim)
     rows, found = lookup_rows(w.keys, grid, bd, C)
+    g = jnp.minimum(rows, C - 1)
+    o = occ[g]
     bits = jnp.where(jnp.any(w.valid & ~found), int(MapError.MISSING_BLOCK), 0)
     bits = bits | jnp.where(jnp.any(w.overflow), int(MapError.WALK_OVERFLOW), 0)
+    delta = jnp.full(o.shape, params.miss_value, F32)
+    is_miss = jnp.ones(o.shape, bool)
+    if params.ndt:
+        # only voxels with enough samples use the NDT rule: compact them (few) before the float64 likelihoods
+        need = (w.valid & found & (o != jnp.inf) & (count[g] >= params.sample_threshold)).ravel()
+        nv = need.shape[0]
+        bits = bits | jnp.where(jnp.sum(need.astype(jnp.int32)) > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
+        (idx,) = jnp.nonzero(need, size=ndt_slots, fill_value=nv)
+        ic = jnp.minimum(idx, nv - 1)
+        gk = g.ravel()[ic]
+        ray = ic // max_steps
+        keys = w.keys.reshape(-1, 3)[ic]
+        mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
+        d_k, m_k = rules.miss_increment(o.ravel()[ic], cov[gk], mean_pos, count[gk], start[ray], end[ray], params)
+        delta = delta.ravel().at[idx].set(d_k, mode="drop").reshape(o.shape)
+        is_miss = is_miss.ravel().at[idx].set(m_k, mode="drop").reshape(o.shape)
     err_out = (err | bits).astype(jnp.int32)
     ok = err_out == 0
     rows = jnp.where(w.valid & ok, rows, C)
-    g = jnp.minimum(rows, C - 1)
-
-    o = occ[g]
-    if params.ndt:
-        mean_pos = rules.mean_decode(mean_coord[g], params.resolution) + voxel_centre(w.keys, params)
-        delta, is_miss = rules.miss_increment(o, cov[g], mean_pos, count[g], start[:, None, :], end[:, None, :],
-                                              params)
-    else:
-        delta = jnp.full(o.shape, params.miss_value, F32)
-        is_miss = jnp.ones(o.shape, bool)
-    occ = occ.at[rows].set(jnp.where(o == jnp.inf, F32(0.0), o), mode="drop")
+    # unobserved voxels start from 0 (OHM: first miss sets v = m); then the increments in ray order
+    occ = occ.at[jnp.where(o == jnp.inf, rows, C)].set(F32(0.0), mode="drop")
     occ = occ.at[rows].add(delta, mode="drop")
-    occ = occ.at[rows].set(jnp.maximum(occ[g], params.vmin), mode="drop")
     if params.ndt_tm:
         miss = miss.at[rows].add(is_miss.astype(U32), mode="drop")
     if params.traversal:
@@ -176,7 +190,7 @@ def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry,
     st, en, ke = start[order], end[order], key_end[order]
     kf = k.astype(F64)
 
-    v0 = L.occ[r]
+    v0 = jnp.maximum(L.occ[r], params.vmin)       # misses leave occupancy unclamped (see miss_op)
     n0 = L.count[r]
     coord0 = L.mean_coord[r]
     centre = voxel_centre(ke, params)
@@ -300,6 +314,12 @@ def hit_op(layers: Layers, err, start, end, key_end, has_hit, intensity, entry, 
     if params.secondary:
         layers = _secondaries(layers, ok, rows_s, has_sec, sec_range)
     return layers, err_out
+
+
+@partial(jax.jit, static_argnames=("params",), donate_argnames=("occ",))
+def clamp_occupancy(occ, params: MapParams):
+    """Apply the deferred miss clamp `max(vmin, occ)` to every voxel (+inf stays +inf)."""
+    return jnp.maximum(occ, params.vmin)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -110,51 +110,49 @@ def walk_rays(start, end, key_start, key_end, resolution: float, max_steps: int,
     dt = jnp.where(t1 != _INF, t1 - t0, t1)
     sd = jnp.where(neg, -1, 1).astype(jnp.int32)
 
-    remaining = k1 - k0
-    limit = remaining == 0                      # sticky per-axis "exhausted" bits of OHM's `limit`
-    tnext = jnp.where(remaining != 0, t0, _INF)
-    cur = k0
-    stepped = jnp.zeros_like(k0)
-    axis = _select(tnext)
-    rows = jnp.arange(n)
+    # OHM tracks `remaining` (= K1 - current), `stepped` (= current - K0) and sticky per-axis "exhausted" bits;
+    # all follow from `cur`. The sticky bits differ from "remaining == 0" only after the ExcludeStartVoxel step
+    # of a ray with K0 == K1 (OHM steps off K1 and then never loops): `stuck` covers that case.
+    stuck = exclude_start & jnp.all(k0 == k1, axis=-1)
+    tnext = jnp.where(k1 != k0, t0, _INF)
+    axes = jnp.arange(3, dtype=jnp.int32)[None, :]
 
-    def step(cur, remaining, stepped, limit, tnext, axis, do):
-        onehot = (jnp.arange(3)[None, :] == axis[:, None]) & do[:, None]
+    def pick(v, axis):
+        return jnp.where(axis == 0, v[:, 0], jnp.where(axis == 1, v[:, 1], v[:, 2]))
+
+    def step(cur, tnext, axis, do):
+        onehot = (axes == axis[:, None]) & do[:, None]
         cur = cur + jnp.where(onehot, sd, 0)
-        remaining = remaining - jnp.where(onehot, sd, 0)
-        stepped = stepped + jnp.where(onehot, sd, 0)
-        k = jnp.abs(stepped).astype(jnp.float64)
-        tn_new = jnp.where(remaining != 0, t0 + no_fma(dt * k), _INF)
+        k = jnp.abs(cur - k0).astype(jnp.float64)
+        tn_new = jnp.where(cur != k1, t0 + no_fma(dt * k), _INF)
         tnext = jnp.where(onehot, tn_new, tnext)
-        limit = limit | (onehot & (remaining == 0))
-        axis = jnp.where(do, _select(tnext), axis)
-        return cur, remaining, stepped, limit, tnext, axis
+        return cur, tnext, jnp.where(do, _select(tnext), axis)
 
+    axis = _select(tnext)
     # ExcludeStartVoxel: one step without a visit (OHM steps even when K0 == K1).
     do0 = exclude_start & ray_valid
-    last = jnp.where(do0, tnext[rows, axis], 0.0)
-    cur, remaining, stepped, limit, tnext, axis = step(cur, remaining, stepped, limit, tnext, axis, do0)
+    last = jnp.where(do0, pick(tnext, axis), 0.0)
+    cur, tnext, axis = step(k0, tnext, axis, do0)
+    walking = ray_valid & ~stuck
     end_pending = ray_valid & ~exclude_end
 
     def body(carry, _):
-        cur, remaining, stepped, limit, tnext, axis, last, end_pending = carry
-        in_loop = ray_valid & ~jnp.all(limit, axis=-1) & jnp.any(cur != k1, axis=-1)
-        t_ax = tnext[rows, axis]
+        cur, tnext, axis, last, end_pending = carry
+        in_loop = walking & jnp.any(cur != k1, axis=-1)
+        t_ax = pick(tnext, axis)
         emit_end = ~in_loop & end_pending
         key_out = jnp.where(in_loop[:, None], cur, jnp.where(emit_end[:, None], k1, 0))
-        enter = jnp.where(in_loop | emit_end, last, 0.0)
         exit_ = jnp.where(in_loop, t_ax, jnp.where(emit_end, length, 0.0))
         valid = in_loop | emit_end
+        enter = jnp.where(valid, last, 0.0)
         last = jnp.where(in_loop, t_ax, last)
-        cur, remaining, stepped, limit, tnext, axis = step(cur, remaining, stepped, limit, tnext, axis, in_loop)
-        end_pending = end_pending & ~emit_end
-        return (cur, remaining, stepped, limit, tnext, axis, last, end_pending), (key_out, enter, exit_, valid)
+        cur, tnext, axis = step(cur, tnext, axis, in_loop)
+        return (cur, tnext, axis, last, end_pending & ~emit_end), (key_out, enter, exit_, valid)
 
-    carry = (cur, remaining, stepped, limit, tnext, axis, last, end_pending)
-    carry, (keys, enter, exit_, valid) = lax.scan(body, carry, None, length=max_steps)
-    cur, remaining, stepped, limit, tnext, axis, last, end_pending = carry
-    still_walking = ray_valid & ~jnp.all(limit, axis=-1) & jnp.any(cur != k1, axis=-1)
-    overflow = still_walking | end_pending
+    carry, (keys, enter, exit_, valid) = lax.scan(body, (cur, tnext, axis, last, end_pending), None,
+                                                  length=max_steps)
+    cur, tnext, axis, last, end_pending = carry
+    overflow = (walking & jnp.any(cur != k1, axis=-1)) | end_pending
     valid = jnp.swapaxes(valid, 0, 1)
     return Walk(keys=jnp.swapaxes(keys, 0, 1), enter=jnp.swapaxes(enter, 0, 1), exit=jnp.swapaxes(exit_, 0, 1),
                 valid=valid, n_visits=valid.sum(axis=1).astype(jnp.int32), overflow=overflow)

@@ -15,16 +15,21 @@ Sensor model (`VLP16`):
 * Dual returns (strongest + last, as nebula's `/velodyne_points_dual`): a beam is *partly blocked* when its first
   echo is inside a permeable volume or its footprint (radius `aperture + divergence/2 × r`) straddles the edge of
   a thin object. Such a beam gives a second, farther echo (the next surface or volume event along the ray) with
-  probability `p_dual_volume` / `p_dual_edge` when the two echoes are at least `dual_min_separation` apart. The
+  probability `p_dual_volume` / `p_dual_edge` when the two echoes are `dual_min_separation` to
+  `dual_max_separation` apart (closer echoes merge into one; a farther one is too weak after the split). The
   near echo gets return_type 1, the far one return_type 2 and secondary = 1; single echoes return_type 3.
 
-The caster (`cast_scan`) is one jit-compiled function of fixed shapes per world: beams [B] × objects [S], beams
-processed in `chunk`-sized blocks; float32 throughout (ranges to 100 m resolve to ~10 µm).
+The caster (`cast_scan`) is one jit-compiled function of fixed shapes: beams [B] in chunks of 160 that point
+in a narrow cone; per chunk the objects whose bounds meet the cone are culled to a fixed number of candidates
+(capacity tiers; overflow is detected and the scan recast with larger tiers, never silently dropped); the
+object table is padded to a size bucket; sensor numbers are traced, not static. float32 throughout (ranges to
+100 m resolve to ~10 µm).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +42,24 @@ INF = np.float32(np.inf)
 
 #: VLP-16 laser id -> elevation (deg): the firing order interleaves low and high beams
 VLP16_LASER_ELEVATIONS = (-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15)
+
+
+class CastParams(NamedTuple):
+    """The sensor numbers the caster uses, as traced float32 scalars (changing them does not recompile)."""
+
+    min_range: jax.Array
+    max_range: jax.Array
+    range_noise: jax.Array
+    dropout: jax.Array
+    beam_divergence: jax.Array
+    aperture_radius: jax.Array
+    intensity_scale: jax.Array
+    intensity_noise: jax.Array
+    falloff_range: jax.Array
+    dual_min_separation: jax.Array
+    dual_max_separation: jax.Array
+    p_dual_volume: jax.Array
+    p_dual_edge: jax.Array
 
 
 @dataclass(frozen=True)
@@ -58,12 +81,16 @@ class VLP16:
     dropout: float = 0.002
     beam_divergence: float = 0.003
     aperture_radius: float = 0.004
-    intensity_scale: float = 110.0
+    intensity_scale: float = 135.0
     intensity_noise: float = 2.0
     falloff_range: float = 35.0
     dual_min_separation: float = 1.0
-    p_dual_volume: float = 0.025
+    dual_max_separation: float = 12.0
+    p_dual_volume: float = 0.35
     p_dual_edge: float = 0.5
+
+    def cast_params(self) -> CastParams:
+        return CastParams(**{f: jnp.asarray(getattr(self, f), _F) for f in CastParams._fields})
 
     @property
     def n_lasers(self) -> int:
@@ -125,11 +152,25 @@ def _cull_bounds(world: World):
     return pts, rad
 
 
+#: object-table sizes (terrain slot included) are padded up to one of these, so that worlds of similar size
+#: share one compilation of the caster
+OBJECT_BUCKETS = (32, 64, 128, 256, 384, 512, 768, 1024, 1536, 2048, 3072, 4096)
+
+
 def world_geometry(world: World) -> dict:
-    """World arrays as float32 JAX arrays. Object index 0 is the terrain; world object j is index j + 1."""
+    """World arrays as float32 JAX arrays. Object index 0 is the terrain; world object j is index j + 1; the
+    table is padded with never-hit objects up to an `OBJECT_BUCKETS` size."""
     s = world.n_objects
     pts, rad = _cull_bounds(world)
-    cat = lambda first, rest: np.concatenate([np.asarray(first)[None], rest]) if s else np.asarray(first)[None]
+    size = next((b for b in OBJECT_BUCKETS if b >= s + 1), s + 1)
+    pad = size - 1 - s
+
+    def cat(first, rest):
+        first = np.asarray(first, np.float64)
+        rest = np.asarray(rest, np.float64).reshape((s,) + first.shape)
+        filler = np.broadcast_to(first, (pad,) + first.shape)
+        return np.concatenate([first[None], rest, filler])
+
     A = world.A if s else np.zeros((0, 3, 3))
     obj = dict(
         At=jnp.asarray(cat(np.eye(3), np.transpose(A, (0, 2, 1))), _F),
@@ -208,7 +249,7 @@ def _terrain_h(terr, x, y):
     return c + sx * x + sy * y + jnp.sum(terr["amp"] * jnp.cos(ph), -1)
 
 
-def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=6, n_secant=4):
+def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=4, n_secant=3):
     """First crossing of the ray below the height field. Only the band of t where the ray is within ±bound of
     the terrain's plane part can cross it: march that band uniformly, bisect the first bracket, then polish with
     a few false-position steps (the field is smooth). o, d: [B, 3] -> t [B] (inf: no hit)."""
@@ -229,7 +270,20 @@ def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=6, n_secant=4):
 
     ks = jnp.arange(n_march + 1, dtype=_F) / n_march
     ts = ta[:, None] + (tb - ta)[:, None] * ks[None]               # [B, M+1]
-    fs = jax.vmap(f, in_axes=1, out_axes=1)(ts)
+    # the march is uniform in t, so each wave's cosine follows cos(x + (j+1)δ) = 2 cos δ cos(x + jδ) - cos(x + (j-1)δ)
+    fx, fy = terr["freq"][:, 0], terr["freq"][:, 1]
+    p0 = o[:, 0:1] * fx + o[:, 1:2] * fy + terr["phase"]           # [B, W]
+    q = d[:, 0:1] * fx + d[:, 1:2] * fy
+    step = ((tb - ta) / n_march)[:, None]
+    x0 = p0 + q * ta[:, None]
+    c_prev, c_cur, two_cos = jnp.cos(x0), jnp.cos(x0 + q * step), 2.0 * jnp.cos(q * step)
+    waves = [c_prev, c_cur]
+    for _ in range(n_march - 1):
+        c_prev, c_cur = c_cur, two_cos * c_cur - c_prev
+        waves.append(c_cur)
+    wsum = jnp.stack(waves, axis=1) @ terr["amp"]                   # [B, M+1]
+    plane = c + sx * (o[:, 0:1] + ts * d[:, 0:1]) + sy * (o[:, 1:2] + ts * d[:, 1:2])
+    fs = o[:, 2:3] + ts * d[:, 2:3] - plane - wsum
     below = fs <= 0
     first = jnp.argmax(below, axis=1)
     found = below.any(axis=1) & (tb > ta)
@@ -330,18 +384,22 @@ def _object_events(obj, o, d, cand, beam_idx, seed):
     return ev, t_out, margin
 
 
-def _echoes(geom, sensor: VLP16, o, d, ev, t_out, margin, ids, beam_idx, seed):
-    """Pick the echoes of each beam from its events. o, d: [B, 3]; ev, t_out, margin, ids: [B, 1 + K] with
-    column 0 = terrain."""
-    b = o.shape[0]
-    obj = geom["obj"]
+def _first_two(ev, t_out, margin, ids):
+    """Reduce events [B, 1 + K] (column 0 = terrain) to the two nearest: t1, id1, t2, id2, exit1 (where the
+    ray leaves the first object), margin1 (m inside its silhouette), all [B]."""
     j1 = jnp.argmin(ev, axis=1)
-    t1 = jnp.take_along_axis(ev, j1[:, None], 1)[:, 0]
-    id1 = jnp.take_along_axis(ids, j1[:, None], 1)[:, 0]
+    pick = lambda a, j: jnp.take_along_axis(a, j[:, None], 1)[:, 0]
     ev_others = jnp.where(jnp.arange(ev.shape[1])[None] == j1[:, None], INF, ev)
     j2 = jnp.argmin(ev_others, axis=1)
-    t2 = jnp.take_along_axis(ev_others, j2[:, None], 1)[:, 0]
-    id2 = jnp.take_along_axis(ids, j2[:, None], 1)[:, 0]
+    return dict(t1=pick(ev, j1), id1=pick(ids, j1), t2=pick(ev_others, j2), id2=pick(ids, j2),
+                exit1=pick(t_out, j1), margin1=pick(margin, j1))
+
+
+def _echoes(geom, sensor: CastParams, o, d, near, beam_idx, seed):
+    """Turn the two nearest events of each beam (`_first_two`, [B] arrays) into reported echoes."""
+    b = o.shape[0]
+    obj = geom["obj"]
+    t1, id1, t2, id2 = near["t1"], near["id1"], near["t2"], near["id2"]
     lam1 = obj["lam"][id1]
     perm1 = lam1 > 0
     # per-beam draws from the counter hash (streams 1..): far cheaper on a CPU than threefry for 10 × B
@@ -354,17 +412,17 @@ def _echoes(geom, sensor: VLP16, o, d, ev, t_out, margin, ids, beam_idx, seed):
 
     # a second free path inside the same volume competes with the objects behind it
     s2 = -jnp.log1p(-uni(1)) / jnp.where(perm1, lam1, 1.0)
-    exit1 = jnp.take_along_axis(t_out, j1[:, None], 1)[:, 0]
+    exit1 = near["exit1"]
     same = perm1 & (t1 + s2 < exit1) & (t1 + s2 < t2)
     t2 = jnp.where(same, t1 + s2, t2)
     id2 = jnp.where(same, id1, id2)
-    margin1 = jnp.take_along_axis(margin, j1[:, None], 1)[:, 0]
+    margin1 = near["margin1"]
     footprint = sensor.aperture_radius + 0.5 * sensor.beam_divergence * t1
     edge = (~perm1) & (margin1 < footprint)
     p_dual = jnp.where(perm1, sensor.p_dual_volume, jnp.where(edge, sensor.p_dual_edge, 0.0))
-    tmax = _F(sensor.max_range)
+    tmax = sensor.max_range
     valid1 = (t1 >= sensor.min_range) & (t1 < tmax)
-    dual = ((uni(2) < p_dual) & (t2 - t1 >= sensor.dual_min_separation)
+    dual = ((uni(2) < p_dual) & (t2 - t1 >= sensor.dual_min_separation) & (t2 - t1 <= sensor.dual_max_separation)
             & (t2 < tmax) & valid1)
 
     def incidence(tid, t, stream):
@@ -405,8 +463,9 @@ def _echoes(geom, sensor: VLP16, o, d, ev, t_out, margin, ids, beam_idx, seed):
                 valid1=valid1, dual=dual)
 
 
-def _cast_group(geom, sensor, o, d, cand, beam_idx, t_ground, seed):
-    """Echoes of m chunks with their candidates. o, d: [m, c, 3]; cand: [m, K]; beam_idx, t_ground: [m, c]."""
+def _near_group(geom, o, d, cand, beam_idx, t_ground, seed):
+    """The two nearest events of the beams of m chunks with their candidates. o, d: [m, c, 3]; cand: [m, K];
+    beam_idx, t_ground: [m, c]. Returns `_first_two`'s dict of [m, c] arrays."""
     m, c, _ = o.shape
     k = cand.shape[1]
     b = m * c
@@ -415,76 +474,98 @@ def _cast_group(geom, sensor, o, d, cand, beam_idx, t_ground, seed):
     ids = jnp.concatenate([jnp.zeros((b, 1), jnp.int32),
                            jnp.broadcast_to(cand[:, None], (m, c, k)).reshape(b, k)], axis=1)
     inf = jnp.full((b,), INF, _F)
-    out = _echoes(geom, sensor, o.reshape(b, 3), d.reshape(b, 3), full(t_ground, ev), full(inf, t_out),
-                  full(inf, margin), ids, beam_idx.reshape(b), seed)
+    out = _first_two(full(t_ground, ev), full(inf, t_out), full(inf, margin), ids)
     return {n: v.reshape(m, c) for n, v in out.items()}
 
 
-#: default candidate capacities: (per light chunk, number of heavy chunks, per heavy chunk)
-DEFAULT_CAPS = (16, 24, 64)
+#: default candidate capacities: ((chunks, candidates each), ...) for the busiest chunks first, then the
+#: candidates of every remaining chunk. Most chunks see one or two objects; the few looking along the ground
+#: through the whole forest see dozens.
+DEFAULT_CAPS = ((12, 64), (36, 16), 6)
 
 
-@partial(jax.jit, static_argnames=("sensor", "chunk", "caps"))
-def cast_scan(geom, sensor: VLP16, origins, dirs, seed, chunk: int = 160, caps: tuple = DEFAULT_CAPS):
+def _tiers(caps, n, s1):
+    """Static (start, stop, K) row ranges of the chunks sorted by candidate count, busiest first."""
+    out, start = [], 0
+    for h, k in caps[:-1]:
+        stop = min(n, start + h)
+        if stop > start:
+            out.append((start, stop, min(k, s1)))
+        start = stop
+    if start < n:
+        out.append((start, n, min(caps[-1], s1)))
+    return out
+
+
+@partial(jax.jit, static_argnames=("chunk", "caps"))
+def cast_scan(geom, sensor: CastParams, origins, dirs, seed, chunk: int = 160, caps: tuple = DEFAULT_CAPS):
     """Cast one scan. origins, dirs: [B, 3] float32 (world m; unit), ordered so that each consecutive `chunk`
     of beams points in a narrow cone (the culling groups them); B a multiple of `chunk`. seed: uint32 (free
     paths, noise, dual draws: everything random is a hash of (seed, beam, object, stream)).
 
-    caps = (K_light, H, K_heavy): the H chunks with the most candidate objects are cast against up to K_heavy
-    candidates each, the rest against K_light (a few chunks look along the ground through the whole forest;
-    most see a handful of objects).
+    caps (see DEFAULT_CAPS): chunks are sorted by their number of candidate objects and cast in tiers, the
+    busiest `caps[0][0]` against up to `caps[0][1]` candidates each, and so on; the rest against `caps[-1]`.
 
     Returns (echoes, need): echoes = dict of [B] arrays: r1, r2 float32 m (first / second echo range),
     i1, i2 float32 intensity, id1, id2 int32 object (0 = terrain, j + 1 = world object j), valid1 bool (first
-    echo reported), dual bool (second echo reported too); need = [2] int32: the most candidates of any chunk
-    and of the busiest light chunk. need[0] > K_heavy or need[1] > K_light means candidates were dropped: the
-    caller must grow `caps` and cast again (`cast_with_growth`).
+    echo reported), dual bool (second echo reported too); need = [tiers] int32, the most candidates of any
+    chunk in each tier. need[i] > that tier's K means candidates were dropped: the caller must grow `caps`
+    and cast again (`cast_with_growth`).
     """
     b = origins.shape[0]
     n = b // chunk
     s1 = geom["obj"]["kind"].shape[0]
-    k_lo, n_hi, k_hi = min(caps[0], s1), min(caps[1], n), min(caps[2], s1)
     o = origins.reshape(n, chunk, 3)
     d = dirs.reshape(n, chunk, 3)
-    score, count = _cull(geom["obj"], o, d, _F(sensor.max_range))
+    score, count = _cull(geom["obj"], o, d, sensor.max_range)
     beam_idx = jnp.arange(b, dtype=jnp.uint32).reshape(n, chunk)
-    t_ground = _terrain_event(geom["terrain"], origins, dirs, _F(sensor.max_range)).reshape(n, chunk)
+    t_ground = _terrain_event(geom["terrain"], origins, dirs, sensor.max_range).reshape(n, chunk)
     rank = jnp.argsort(-count)
-    parts = [(rank[:n_hi], k_hi)] + ([(rank[n_hi:], k_lo)] if n_hi < n else [])
-    out = None
-    for idx, k in parts:
-        res = _cast_group(geom, sensor, o[idx], d[idx], _select(score[idx], k), beam_idx[idx], t_ground[idx], seed)
-        if out is None:
-            out = {name: jnp.zeros((n, chunk), v.dtype) for name, v in res.items()}
-        out = {name: out[name].at[idx].set(res[name]) for name in out}
-    need_lo = count[rank[n_hi]] if n_hi < n else jnp.int32(0)
-    return {name: v.reshape(b) for name, v in out.items()}, jnp.stack([jnp.max(count), need_lo]).astype(jnp.int32)
+    near, need = None, []
+    for start, stop, k in _tiers(caps, n, s1):
+        idx = rank[start:stop]
+        res = _near_group(geom, o[idx], d[idx], _select(score[idx], k), beam_idx[idx], t_ground[idx], seed)
+        if near is None:
+            near = {name: jnp.zeros((n, chunk), v.dtype) for name, v in res.items()}
+        near = {name: near[name].at[idx].set(res[name]) for name in near}
+        need.append(count[rank[start]])
+    near = {name: v.reshape(b) for name, v in near.items()}
+    out = _echoes(geom, sensor, origins, dirs, near, beam_idx.reshape(b), seed)
+    return out, jnp.stack(need).astype(jnp.int32)
 
 
 def cast_with_growth(geom, sensor: VLP16, origins, dirs, seed: int, chunk: int = 160,
                      caps: tuple = DEFAULT_CAPS):
-    """`cast_scan` with the overflow check: on overflow grows the heavy capacity to the next power of two, or
-    doubles the number of heavy chunks, and casts again. Returns (echoes as numpy arrays, caps used)."""
+    """`cast_scan` with the overflow check. When a tier overflowed, the busiest tier gets a larger capacity
+    (next power of two) or the tier above a lower one takes twice as many chunks; then it casts again.
+    Returns (echoes as numpy arrays, caps used: pass them to the next scan to keep one compilation)."""
     o = jnp.asarray(origins, _F)
     d = jnp.asarray(dirs, _F)
+    params = sensor.cast_params()
     n = len(origins) // chunk
+    s1 = int(geom["obj"]["kind"].shape[0])
     while True:
-        out, need = cast_scan(geom, sensor, o, d, jnp.uint32(seed & 0xFFFFFFFF), chunk=chunk, caps=caps)
-        need_hi, need_lo = (int(v) for v in np.asarray(need))
-        k_lo, n_hi, k_hi = caps
-        if need_hi <= k_hi and need_lo <= k_lo:
+        out, need = cast_scan(geom, params, o, d, jnp.uint32(seed & 0xFFFFFFFF), chunk=chunk, caps=caps)
+        need = [int(v) for v in np.asarray(need)]
+        tiers = _tiers(caps, n, s1)
+        over = [i for i, (t, nd) in enumerate(zip(tiers, need)) if nd > t[2]]
+        if not over:
             return {k: np.asarray(v) for k, v in out.items()}, caps
-        if need_hi > k_hi:
-            k_hi = int(2 ** np.ceil(np.log2(need_hi)))
-        if need_lo > k_lo:
-            n_hi = min(n, 2 * n_hi)
-        caps = (k_lo, n_hi, k_hi)
+        heavy = [list(hk) for hk in caps[:-1]]
+        for i in over:
+            if i == 0:
+                heavy[0][1] = int(2 ** np.ceil(np.log2(need[0])))
+            else:
+                heavy[i - 1][0] = min(n, 2 * heavy[i - 1][0])
+        caps = tuple(tuple(hk) for hk in heavy) + (caps[-1],)
 
 
 def cast_rays(world: World, origins: np.ndarray, dirs: np.ndarray, sensor: VLP16 | None = None, seed: int = 0,
-              chunk: int = 64, geom: dict | None = None) -> dict:
-    """Host convenience for arbitrary rays (tests, probes). origins, dirs: [N, 3] m / unit world (rays are
-    cast in the given order, `chunk` at a time; coherent neighbours cull better).
+              block: int | None = None, geom: dict | None = None) -> dict:
+    """Host convenience for arbitrary rays (tests, probes). origins, dirs: [N, 3] m / unit world. Rays are cast
+    in the given order, 160 at a time (give neighbouring rays similar directions: they are culled together),
+    padded to a multiple of `block` rays (default: one scan's beams, so that it shares `simulate`'s compiled
+    caster).
 
     Returns numpy arrays [N]: r1, r2 (m; noisy as `sensor` says), i1, i2, valid1, dual, cls1, cls2 (class ids
     of the echoes' objects; ground = 1) and obj1, obj2 (world object index, -1 = terrain).
@@ -493,15 +574,23 @@ def cast_rays(world: World, origins: np.ndarray, dirs: np.ndarray, sensor: VLP16
 
     sensor = VLP16() if sensor is None else sensor
     geom = world_geometry(world) if geom is None else geom
+    block = sensor.n_beams if block is None else int(block)
+    chunk = 160 if block % 160 == 0 else 1
     o = np.asarray(origins, np.float64).reshape(-1, 3)
     d = np.asarray(dirs, np.float64).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     n = len(o)
-    pad = (-n) % chunk
-    op = np.concatenate([o, np.repeat(o[-1:], pad, 0)]) if pad else o
-    dp = np.concatenate([d, np.repeat(d[-1:], pad, 0)]) if pad else d
-    res, _ = cast_with_growth(geom, sensor, op, dp, seed, chunk=chunk, caps=(8, 4, 32))
-    res = {k: v[:n] for k, v in res.items()}
+    res = {}
+    for s0 in range(0, n, block):
+        ob, db = o[s0:s0 + block], d[s0:s0 + block]
+        pad = block - len(ob)
+        if pad:
+            ob = np.concatenate([ob, np.repeat(ob[-1:], pad, 0)])
+            db = np.concatenate([db, np.repeat(db[-1:], pad, 0)])
+        part, _ = cast_with_growth(geom, sensor, ob, db, seed + s0, chunk=chunk)
+        for k, v in part.items():
+            res.setdefault(k, []).append(v[:block - pad])
+    res = {k: np.concatenate(v) for k, v in res.items()}
     cls_of = np.concatenate([[CLASS_IDS["ground"]], world.cls])
     res["obj1"] = res["id1"] - 1
     res["obj2"] = res["id2"] - 1

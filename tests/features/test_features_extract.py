@@ -106,3 +106,21 @@ def test_bounds_crop_on_mean_position():
     inside = np.all((full.coords >= b[:3]) & (full.coords <= b[3:]), axis=1)
     assert 0 < len(c) == inside.sum()
     np.testing.assert_array_equal(c.features, full.features[inside])
+
+
+def test_adjacency_semantics_agree_with_real_legacy_export(shared):
+    """ForestTrav's own adj_* export: on interior voxels of the real GT crop, the mean over the file's
+    26-neighbours reproduces adj_mean_count/adj_hit_count for 83% of voxels (the rest have neighbours that
+    were exported without labels, so they are not in the file). Wrong semantics (self included, /26, 6- or
+    18-neighbourhoods) match almost none."""
+    from ftjax.io.foresttrav_csv import read_columns
+    c = read_columns(shared("data", "foresttrav_samples", "legacy_gt_map_crop.csv"), canonical_names=True)
+    k = np.floor_divide(np.stack([c["x"], c["y"], c["z"]], 1), 0.1).astype(np.int64)
+    lo, hi = k.min(0), k.max(0)
+    interior = np.all((k > lo + 1) & (k < hi - 1), axis=1)
+    m, n = neighbour_mean(np.stack([c["mean_count"], c["hit_count"]], 1), k)
+    for j, name in enumerate(("adj_mean_count", "adj_hit_count")):
+        ok = np.isclose(m[:, j], c[name], rtol=1e-4)
+        assert ok[interior].mean() > 0.8, name
+    wrong = (m[:, 0] * n + c["mean_count"]) / (n + 1)  # self included
+    assert np.isclose(wrong, c["adj_mean_count"], rtol=1e-4)[interior].mean() < 0.1

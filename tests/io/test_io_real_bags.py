@@ -118,3 +118,40 @@ def test_io_real_bag_info(shared):
     vlp = bag_info(shared(*VLP))
     assert vlp["would_use"]["candidates"] == ["/velodyne_points", "/velodyne_points_dual"]
     assert vlp["would_use"]["per_topic"]["/velodyne_points"]["dual"] == "infer"
+
+
+def _map(rays: RayBatch, exclude_origin: bool):
+    from ftjax.mapping import MapParams, integrate, new_map, voxel_table
+
+    m = integrate(new_map(MapParams(resolution=0.2, ray_length_max=20.0, exclude_origin=exclude_origin)), rays)
+    return m, voxel_table(m)
+
+
+@pytest.mark.heavy
+def test_io_real_ouster_maps_equal_with_odometry_and_tf(shared):
+    """bag -> ray batches -> map, once with /odom and once with /tf: identical maps (~1-2 min of jit on CPU)."""
+    path = shared(*OUSTER)
+    maps = []
+    for kw in ({}, {"poses": "tf"}):
+        src = BagSource(path, extrapolate=0.1, **kw)
+        from ftjax.mapping import MapParams, integrate, new_map, voxel_table
+        m = new_map(MapParams(resolution=0.2, ray_length_max=20.0,
+                              exclude_origin=src.describe()["mapper"]["exclude_origin"]))
+        for rays in src.ray_batches(max_rays=65536):  # streamed, as `ftjax map` does
+            m = integrate(m, rays)
+        maps.append(voxel_table(m))
+        assert m.stats.rays_in == 322_536
+    a, b = maps
+    assert len(a["key"]) > 100_000 and set(a) == set(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.mark.heavy
+def test_io_real_vlp16_maps_secondary_returns(shared):
+    """The VLP-16 dual bag maps with its static pose: every secondary return lands in the secondary layers."""
+    src = BagSource(shared(*VLP), topic="/velodyne_points")
+    rays = src.all_rays()
+    m, t = _map(rays, src.describe()["mapper"]["exclude_origin"])
+    nsec = int((rays.return_number > 0).sum())
+    assert m.stats.secondary == nsec and int(t["sec_count"].sum()) == nsec

@@ -18,7 +18,10 @@ from ftjax.mapping.params import MapParams
 from ftjax.mapping.walk import walk_rays, walk_steps_needed_np
 
 _filter = jax.jit(filter_rays, static_argnames="params")
-FIELDS = [n for n in LAYER_SPEC if n != "cov"]
+# Parameter set A (spec §7.2: ohmpop defaults, 5 m clipping, exclude-origin) and B (ForestTrav yaml, no clip).
+P_A = MapParams(resolution=0.1, ray_length_max=5.0, exclude_origin=True)
+P_B = MapParams(hit_prob=0.7, clamp_max=10.0)
+GOLDEN_SHAPES = dict(max_steps=128, n_pad=5632, capacity=65536)  # one walk bucket for the golden file
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +40,9 @@ def _pad_rays(o, s, it, rn, n_pad):
             np.concatenate([rn, np.zeros(k, np.uint8)]))
 
 
-def run_exact(o, s, it, rn, params, max_steps=None, batches=1):
+def run_exact(o, s, it, rn, params, max_steps=None, batches=1, n_pad=512, capacity=4096):
     """Test driver: filter, key, walk and index N rays, then apply_exact batch by batch.
+    Rays are padded to a multiple of n_pad and the capacity to >= `capacity`, so tests share compilations.
     Returns (keys [V, 3], layers as numpy, last_exit)."""
     n = len(o)
     it = np.asarray(it, np.float32)
@@ -46,8 +50,8 @@ def run_exact(o, s, it, rn, params, max_steps=None, batches=1):
     bounds = np.linspace(0, n, batches + 1).astype(int)
     prepared, all_keys = [], []
     for b0, b1 in zip(bounds[:-1], bounds[1:]):
-        n_pad = max(512, int(math.ceil((b1 - b0) / 512)) * 512)
-        bo, bs, bi, br = _pad_rays(o[b0:b1], s[b0:b1], it[b0:b1], rn[b0:b1], n_pad)
+        n_b = max(n_pad, int(math.ceil((b1 - b0) / n_pad)) * n_pad)
+        bo, bs, bi, br = _pad_rays(o[b0:b1], s[b0:b1], it[b0:b1], rn[b0:b1], n_b)
         filt = jax.tree.map(np.asarray, _filter(bo, bs, params=params))
         ks, vs = point_to_key_np(filt.start, params)
         ke, ve = point_to_key_np(filt.end, params)
@@ -66,7 +70,7 @@ def run_exact(o, s, it, rn, params, max_steps=None, batches=1):
         prepared.append((filt, w, ke, hit_ok, sk, sec_ok, bi, br, sec_range))
         all_keys += [w.keys[w.valid], ke[hit_ok], sk[sec_ok]]
     uk = np.unique(np.concatenate(all_keys), axis=0)
-    cap = 1 << max(10, math.ceil(math.log2(len(uk))))
+    cap = max(capacity, 1 << math.ceil(math.log2(len(uk))))
     lut = {tuple(k): i for i, k in enumerate(uk)}
 
     def index(keys, mask):
@@ -143,8 +147,7 @@ def _forest_scene(rng, n_rays, n_poses=5):
 def test_golden_A_defaults(shared):
     rays = np.loadtxt(shared("data", "ohm_golden", "rays.txt"))
     o, s, it, rn = rays[:, :3], rays[:, 3:6], rays[:, 6].astype(np.float32), rays[:, 7].astype(np.uint8)
-    p = MapParams(resolution=0.1, ray_length_max=5.0, exclude_origin=True)
-    keys, L, _ = run_exact(o, s, it, rn, p)
+    keys, L, _ = run_exact(o, s, it, rn, P_A, **GOLDEN_SHAPES)
     G = np.genfromtxt(shared("data", "ohm_golden", "golden_A_defaults.csv"), delimiter=",", names=True)
     gk = np.stack([G["gx"], G["gy"], G["gz"]], 1).astype(np.int64)
     lut = {tuple(k): i for i, k in enumerate(keys)}
@@ -171,7 +174,7 @@ def test_param_set_B_random_scene_matches_ohm_ref(ohm_ref):
     # ForestTrav yaml probabilities (hit 0.7, clamp [-2, 10]), no clipping, no exclude-origin.
     rng = np.random.default_rng(11)
     o, s, it, rn = _forest_scene(rng, 700)
-    p = MapParams(hit_prob=0.7, clamp_max=10.0)
+    p = P_B
     keys, L, ref = _assert_same_as_ref(ohm_ref, o, s, it, rn, p, max_steps=64)
     assert (L.count >= 3).sum() > 30 and (L.sec_count > 0).sum() > 10 and (L.miss > 0).any()
     assert (L.hit[L.count >= 3] < L.count[L.count >= 3]).any()  # the NDT-TM hit/miss rule declined some hits
@@ -194,8 +197,7 @@ def test_dynamic_scene_reinitialisation_matches_ohm_ref(ohm_ref):
     s[n1:n1 + n2, 0] = 2.02
     it = np.concatenate([rng.normal(20, 3, n1), rng.normal(20, 3, n2), rng.normal(50, 3, n3)]).astype(np.float32)
     rn = np.zeros(len(o), np.uint8)
-    p = MapParams(hit_prob=0.7, clamp_max=10.0)
-    keys, L, _ = _assert_same_as_ref(ohm_ref, o, s, it, rn, p, max_steps=64)
+    keys, L, _ = _assert_same_as_ref(ohm_ref, o, s, it, rn, P_B, max_steps=64)
     wall_vox = np.flatnonzero(keys[:, 0] == 10)
     assert len(wall_vox) == 1
     i = wall_vox[0]
@@ -206,7 +208,7 @@ def test_dynamic_scene_reinitialisation_matches_ohm_ref(ohm_ref):
 
 def test_traversal_through_and_into():
     # OHM Traversal.*: chord of the ray in voxel (0,0,0) = [0, 0.1]^3.
-    p = MapParams(exclude_origin=False)
+    p = P_B  # traversal does not depend on the probabilities; shares the compilation
     res = p.resolution
     c = 0.05
     rays = [((c, c, -0.25), (c, c, 0.35), res), ((-0.15, -0.15 + 1e-9, c), (0.25, 0.25 + 1e-9, c), res * 2 ** 0.5),
@@ -214,17 +216,17 @@ def test_traversal_through_and_into():
             ((c, c, -0.25), (c, c, c), res / 2), ((-0.15, -0.15 + 1e-9, c), (c, c, c), res / 2 * 2 ** 0.5),
             ((-0.15, -0.15 + 2e-9, -0.15 + 1e-9), (c, c, c), res / 2 * 3 ** 0.5)]
     for start, end, chord in rays:
-        keys, L, _ = run_exact(np.array([start]), np.array([end]), [1.0], [0], p, max_steps=16)
+        keys, L, _ = run_exact(np.array([start]), np.array([end]), [1.0], [0], p, max_steps=64)
         i = np.flatnonzero((keys == 0).all(1))[0]
         assert abs(float(L.trav[i]) - chord) < 1e-3, (start, end, float(L.trav[i]), chord)
 
 
 def test_dual_return_with_exclude_origin():
     # OHM SecondarySample.DualReturnRay / ExcludeOrigin.
-    p = MapParams(exclude_origin=True)
+    p = P_A  # rays shorter than 5 m: the clipping of set A does not apply; shares the golden compilation
     o = np.array([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05]])
     s = np.array([[1.05, 0.05, 0.05], [2.05, 0.05, 0.05]])
-    keys, L, _ = run_exact(o, s, [5.0, 7.0], [0, 1], p, max_steps=16)
+    keys, L, _ = run_exact(o, s, [5.0, 7.0], [0, 1], p, **GOLDEN_SHAPES)
     occ = {k[0]: L.occ[i] for i, k in enumerate(keys)}
     assert 0 not in occ or occ[0] == np.inf
     assert occ[10] == p.hit_value and occ[20] == p.hit_value
