@@ -3,7 +3,7 @@
 Forest-like rays: a sensor moving along a path at 0.7 m height, rays to the ground plane, to tree trunks
 (vertical cylinders) and to random vegetation points, with log-normal lengths of mean ~7.5 m at 0.1 m voxels.
 For each configuration (occupancy-only = ndt False, full NDT-TM) and ordering, the map is integrated once to
-compile (warm-up on the same rays, so every shape bucket is seen) and then timed on a fresh map.
+compile (warm-up on the first quarter of the rays) and then timed on all rays with a fresh map.
 
     python scripts/bench_mapping.py --rays 300000 --orderings batched,exact --exact-rays 20000
 """
@@ -18,8 +18,9 @@ import time
 import numpy as np
 
 
-def forest_rays(n: int, seed: int = 0, mean_length: float = 7.5, rays_per_pose: int = 2000):
-    """n forest-like rays (RayBatch). Deterministic for a seed."""
+def forest_rays(n: int, seed: int = 0, free_length: float = 10.5, rays_per_pose: int = 2000):
+    """n forest-like rays (RayBatch), deterministic for a seed. free_length: mean of the log-normal length of
+    rays that hit no trunk or ground; with the ground cut and the trunk hits the mean ray is ~7.5 m."""
     from ftjax.mapping import RayBatch
 
     rng = np.random.default_rng(seed)
@@ -32,10 +33,10 @@ def forest_rays(n: int, seed: int = 0, mean_length: float = 7.5, rays_per_pose: 
     trunks = np.stack([rng.uniform(-10, 10 + 0.05 * n_pose, 300), rng.uniform(-12, 12, 300)], axis=1)
     radius = 0.15
     sigma = 0.5
-    mu = np.log(mean_length) - 0.5 * sigma ** 2
+    mu = np.log(free_length) - 0.5 * sigma ** 2
     length = rng.lognormal(mu, sigma, n)
     az = rng.uniform(-np.pi, np.pi, n)
-    el = rng.uniform(np.radians(-25), np.radians(12), n)
+    el = rng.uniform(np.radians(-10), np.radians(15), n)
     d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
     end = origin + d * length[:, None]
     # ground plane z = 0: cut rays that would go below it
@@ -82,18 +83,21 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
         for ordering in orderings:
             n = n_rays if ordering == "batched" else min(n_rays, exact_rays)
             rays = rays_all.slice(0, n)
+            # warm-up on the first quarter (compiles most shapes; a later capacity growth compiles in the timed run,
+            # which is reported as compiles_timed_run)
             t0 = time.perf_counter()
-            m = integrate(new_map(params), rays, ordering=ordering, batch_size=batch_size)
+            m = integrate(new_map(params), rays.slice(0, max(1, n // 4)), ordering=ordering, batch_size=batch_size)
             jax.block_until_ready(m.layers.occ)
             t_first = time.perf_counter() - t0
             compiles = m.stats.compiles
+            del m
             t0 = time.perf_counter()
             m = integrate(new_map(params), rays, ordering=ordering, batch_size=batch_size)
             jax.block_until_ready(m.layers.occ)
             t = time.perf_counter() - t0
             rec = {"config": "ndt_tm" if ndt else "occupancy", "ordering": ordering, "rays": n,
-                   "seconds": t, "rays_per_s": n / t, "first_run_seconds_incl_compile": t_first,
-                   "compiles_first_run": compiles, "compiles_second_run": m.stats.compiles,
+                   "seconds": t, "rays_per_s": n / t, "warmup_seconds_quarter_rays_incl_compile": t_first,
+                   "compiles_warmup": compiles, "compiles_timed_run": m.stats.compiles,
                    "blocks": m.num_blocks, "block_growths": m.stats.block_growths, "redos": m.stats.redos,
                    "peak_rss_mib": _rss_mib()}
             try:

@@ -21,6 +21,8 @@ def _run(args: argparse.Namespace) -> int:
     from ftjax.data.synthetic import SYNTHETIC_LFE, SyntheticConfig, build_dataset, dataset_dir
 
     out = Path(args.out)
+    if args.scenes < 1:
+        raise InputError(f"--scenes must be at least 1, got {args.scenes}")
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; --out names the dataset folder")
     cfg = SyntheticConfig(resolution=args.resolution, duration=args.duration, size=tuple(args.size),

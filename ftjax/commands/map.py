@@ -167,8 +167,8 @@ def register(subparsers) -> None:
     c.add_argument("--return-number", choices=("file", "auto", "none"), default="file",
                    help="'file': the PLY's return_number field when present (default); 'auto': consecutive points "
                         "with an identical time are returns 2, 3, ...; 'none': all primary")
-    c.add_argument("--time-tolerance", type=float, default=0.0, metavar="S",
-                   help="accept points up to S seconds outside the trajectory's span (extrapolated); others are "
+    p.add_argument("--time-tolerance", type=float, default=0.0, metavar="S",
+                   help="accept points up to S seconds outside the poses' time span (extrapolated); others are "
                         "rejected and counted (default 0)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, metavar="N",
                    help="rays read and integrated at a time (bounds memory; default 65536)")

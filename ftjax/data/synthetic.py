@@ -29,7 +29,7 @@ import numpy as np
 
 from ftjax.errors import InputError
 from ftjax.labels.fuse import VoxelLabels, fuse_labels
-from ftjax.labels.lfe import LfeConfig, RobotEvents, select_events
+from ftjax.labels.lfe import LfeConfig, RobotEvents
 
 #: LfE for the simulated robot: the paper-default boxes, but the collision box starts 0.1 m above base_link
 #: (which the simulator puts on the ground) so that the ground voxel in front of an obstacle is not observed
@@ -148,6 +148,22 @@ def label_cloud(cloud, world, drive, config: SyntheticConfig, rng: np.random.Gen
                        apply_min_interval=False)
 
 
+def simulate_scene(world, path, config: SyntheticConfig, seed: int):
+    """Drive `path` and scan the world (`ftjax.sim.simulate`): returns (Drive, RayBatch of the scans, every
+    `config.ray_stride`-th ray)."""
+    from ftjax.sim import recording_rays, simulate
+
+    rec = simulate(world, path, config.duration, seed=seed)
+    rays = recording_rays(rec)
+    if config.ray_stride > 1:
+        from ftjax.mapping.rays import RayBatch
+
+        k = int(config.ray_stride)
+        rays = RayBatch(rays.origins[::k], rays.samples[::k], rays.intensity[::k], rays.return_number[::k],
+                        None if rays.time is None else rays.time[::k])
+    return rec.drive, rays
+
+
 #: rays integrated per call (bounds memory, as `ftjax map --chunk`)
 RAY_CHUNK = 65536
 
@@ -178,22 +194,14 @@ class SceneResult:
 def build_scene(scene_id: int, seed: int, config: SyntheticConfig = SyntheticConfig()) -> SceneResult:
     """Simulate, map, extract and label one scene (deterministic in (seed, scene_id))."""
     from ftjax.features import extract_features
-    from ftjax.sim import make_world, plan_path, recording_rays, simulate
+    from ftjax.sim import make_world, plan_path
 
     sub = int(np.random.SeedSequence([int(seed), int(scene_id)]).generate_state(1)[0])
     tm = {}
     t0 = time.perf_counter()
     world = make_world(seed=sub, density=config.density, size=config.size)
     path = plan_path(world, seed=sub, duration=config.duration)
-    rec = simulate(world, path, config.duration, seed=sub)
-    drv = rec.drive
-    rays = recording_rays(rec)
-    if config.ray_stride > 1:
-        from ftjax.mapping.rays import RayBatch
-
-        k = int(config.ray_stride)
-        rays = RayBatch(rays.origins[::k], rays.samples[::k], rays.intensity[::k], rays.return_number[::k],
-                        None if rays.time is None else rays.time[::k])
+    drv, rays = simulate_scene(world, path, config, sub)
     tm["simulate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     m = map_rays(rays, config.resolution)
@@ -222,8 +230,7 @@ def write_scene(out_dir, scene: SceneResult, config: SyntheticConfig) -> Path:
     lab = scene.labels
     rows = np.ones(len(lab.label), bool) if config.keep_unlabelled else lab.labelled
     cloud = scene.cloud.take(rows)
-    cols = {"label": lab.label[rows].astype(np.int32), "label_prob": lab.label_prob[rows].astype(np.float64),
-            "label_obs": lab.label_obs[rows].astype(np.int32)}
+    cols = lab.as_columns(rows)
     path = dataset_dir(out_dir, config.resolution) / f"{scene.scene_id}_{scene.timestamp}.csv"
     return write_cloud_csv(path, cloud, labels=cols)
 

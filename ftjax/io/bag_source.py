@@ -30,14 +30,23 @@ batch):
    primary was filtered out becomes a primary (counted as `orphan_secondary`).
 7. **Poses** at every point's own time (linear + SLERP through `ftjax.io.trajectory`), so a moving, rotating
    sensor is de-skewed: sample_world = R(t) p + T(t), origin = T(t). Points whose time lies outside the poses
-   (more than `extrapolate` s) are dropped and counted (`outside_poses="drop"`, what OHM's loader does) or
-   raise (`"error"`).
+   (more than `extrapolate` s) are dropped and counted (`outside_poses="drop"`) or raise (`"error"`); a
+   stream in which no point is covered raises. Times are kept as seconds since the bag's first whole second
+   (`t_ref_ns`), not since 1970, where float64 would resolve only ~0.2 us (~10 um of motion for a point 20 m from
+   a lidar turning at 10 Hz); `RayBatch.time` is absolute again. Absolute times in a float32 field (which
+   resolves ~2 minutes at today's epoch) are refused.
 8. **Order**: rays sorted by time, then ring, then return number (primary before its secondary); without a ring
    field, by time only, keeping the cloud's order among equal times.
 
+Frames: the map frame is the poses' frame (Odometry `header.frame_id`, or the root of the TF tree), the sensor
+frame is the cloud's `header.frame_id`, and an Odometry child frame other than the sensor frame is joined to it
+by the TF extrinsic (`ftjax.io.poses`).
+
 exclude_origin: when return numbers are in use, ohmpop ORs `kRfExcludeOrigin` into every ray (primary ones
 included) so the sensor's voxel is never cleared; `describe()["mapper"]["exclude_origin"]` is True exactly then,
-and the mapper should apply it to every ray of the stream.
+and the mapper should apply it to every ray of the stream. "In use" = `dual` resolved to an explicit return field,
+or to inference (`"infer"`, or `"auto"` when the first non-empty cloud has two echoes of one beam); a
+single-return sensor therefore keeps OHM's default (origin voxel cleared).
 
 A stream that yields no ray at all (every cloud empty, all NaN, or no point covered by the poses) raises one
 InputError at its end saying which; nothing has been integrated by then.
@@ -54,7 +63,7 @@ import numpy as np
 from ftjax.errors import InputError
 from ftjax.io.bags import ODOMETRY, POINTCLOUD2, TFMESSAGE, open_bag
 from ftjax.io.pointcloud2 import cloud_size, decode_pointcloud2, field_table, stamp_to_ns
-from ftjax.io.rotations import quat_rotate
+from ftjax.io.rotations import quat_to_matrix
 from ftjax.io.poses import SensorPoses, poses_from_odometry, poses_from_tf, poses_from_trajectory, read_tf
 from ftjax.io.trajectory import Trajectory, read_trajectory_txt
 from ftjax.mapping.rays import RayBatch
@@ -74,10 +83,6 @@ _COUNTERS = ("clouds", "empty_clouds", "points_in", "nonfinite", "too_near", "to
 def _pick(names: Sequence[str], options: Sequence[str]) -> str | None:
     low = {n.lower(): n for n in names}
     return next((low[o] for o in options if o in low), None)
-
-
-def _describe_fields(msg: Any) -> str:
-    return " ".join(n for n, *_ in field_table(msg))
 
 
 def cloud_candidates(bag) -> list[str]:
@@ -313,6 +318,13 @@ class BagSource:
             mode = "absolute" if abs(med - stamp) < abs(med) else "relative"
         self._time_modes_seen.add(mode)
         if mode == "absolute":
+            fin = t[np.isfinite(t)]
+            if raw.dtype.itemsize < 8 and len(fin) and np.spacing(np.float32(np.abs(fin).max())) > 1e-4:
+                raise InputError(
+                    f"{self.path}: {self.topic}: per-point time field '{self.time_field}' holds absolute times "
+                    f"(~{float(np.median(fin)):.0f} s) as {raw.dtype}, which resolves only "
+                    f"{float(np.spacing(np.float32(np.abs(fin).max()))):.3g} s there; de-skewing would be wrong. "
+                    f"Use relative times or float64, or time_field=None to use the header stamps")
             return t - self.t_ref_ns * 1e-9
         return local_stamp + t
 
@@ -368,19 +380,31 @@ class BagSource:
         c["secondary"] += int((rn > 0).sum())
         # one pose per distinct time: a spinning lidar fires several beams at once, so this is far fewer poses
         ut, inv = np.unique(pts["time"], return_inverse=True)
-        pos, quat = self.poses.interpolate(ut, extrapolate=self.extrapolate)
-        samples = pos[inv] + quat_rotate(quat[inv], pts["xyz"])
-        origins = pos[inv].copy()
-        sec = np.flatnonzero(rn > 0)
-        origins[sec] = samples[prev[sec]]
+        inv = inv.reshape(-1)
         # canonical order: time, then beam, then return number, so that the rays do not depend on the order in
-        # which a driver packs its firing blocks
-        # (without a ring the cloud's own order is kept within a time: a secondary follows its primary there)
-        keys = (rn, pts["ring"], pts["time"]) if "ring" in pts else (pts["time"],)
-        order = np.lexsort(keys)
+        # which a driver packs its firing blocks (one int64 key: inv is the time's rank). Without a ring the
+        # cloud's own order is kept within a time: a secondary follows its primary there.
+        if "ring" in pts:
+            ring = pts["ring"] - pts["ring"].min()
+            key = (inv * (int(ring.max()) + 1) + ring) * 256 + np.minimum(rn, 255)
+        else:
+            key = inv
+        order = np.argsort(key, kind="stable")
+        inv_o = inv[order]
+        pos, quat = self.poses.interpolate(ut, extrapolate=self.extrapolate)
+        rot = quat_to_matrix(quat)[inv_o]  # [N, 3, 3]
+        xyz = pts["xyz"][order]
+        origins = pos[inv_o]
+        samples = origins + np.einsum("nij,nj->ni", rot, xyz, optimize=False)
+        rn_o = rn[order]
+        sec = np.flatnonzero(rn_o > 0)
+        if len(sec):
+            where_now = np.empty(len(order), np.int64)
+            where_now[order] = np.arange(len(order))
+            origins[sec] = samples[where_now[prev[order[sec]]]]
         c["rays"] += len(order)
-        return RayBatch(origins[order], samples[order], pts["intensity"][order],
-                        np.minimum(rn[order], 255).astype(np.uint8), self.t_ref_ns * 1e-9 + pts["time"][order])
+        return RayBatch(origins, samples, pts["intensity"][order], np.minimum(rn_o, 255).astype(np.uint8),
+                        self.t_ref_ns * 1e-9 + pts["time"][order])
 
     def _returns(self, pts: dict) -> tuple[np.ndarray, np.ndarray]:
         """(return_number [N] int64, index of the return each secondary starts from [N] int64, -1 for primaries)."""
@@ -560,11 +584,14 @@ def _dedupe(d: dict, idx: np.ndarray) -> np.ndarray:
     with np.errstate(over="ignore"):
         for c in cols:
             h = _mix(h, c.view(np.uint64) if c.dtype == np.int64 else c)
-    order = np.argsort(h, kind="stable")
-    dup = np.zeros(len(idx), bool)
-    same = h[order][1:] == h[order][:-1]
+    order = np.argsort(h)  # not stable (faster); the first occurrence is found per group below
+    hs = h[order]
+    same = hs[1:] == hs[:-1]
     for c in cols:
         cs = c[order]
         same &= cs[1:] == cs[:-1]
-    dup[order[1:][same]] = True
-    return idx[~dup]
+    if not same.any():
+        return idx
+    start = np.flatnonzero(np.concatenate([[True], ~same]))
+    keep = np.minimum.reduceat(order, start)  # the earliest index of each group of equal keys
+    return idx[np.sort(keep)]

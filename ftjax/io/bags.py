@@ -140,8 +140,9 @@ class Bag:
             except StopIteration:
                 return
             except Exception as e:
-                raise InputError(f"{self.path}: reading message {idx} of topic(s) {sorted(set(c.topic for c in conns))} "
-                                 f"failed; the bag is truncated or corrupted ({type(e).__name__}: {e})") from None
+                names = sorted(set(c.topic for c in conns))
+                raise InputError(f"{self.path}: reading message {idx} of topic(s) {names} failed; the bag is "
+                                 f"truncated or corrupted ({type(e).__name__}: {e})") from None
             idx += 1
             if not deserialize:
                 yield conn.topic, conn.msgtype, int(t), raw

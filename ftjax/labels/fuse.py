@@ -48,6 +48,13 @@ class VoxelLabels:
         """[V] bool, rows with a label (0 or 1)."""
         return self.label >= 0
 
+    def as_columns(self, rows=None) -> dict:
+        """The released-format label columns {label, label_prob, label_obs} (optionally for `rows`), ready for
+        `ftjax.io.foresttrav_csv.write_cloud_csv(..., labels=...)`."""
+        sel = slice(None) if rows is None else rows
+        return {"label": self.label[sel].astype(np.int32), "label_prob": self.label_prob[sel].astype(np.float64),
+                "label_obs": self.label_obs[sel].astype(np.int32)}
+
 
 def fuse_counts(n_free: np.ndarray, n_col: np.ndarray, hand_state: np.ndarray, config: LfeConfig) -> VoxelLabels:
     """Labels from LfE counts and hand-label states (all [V]); see the module docstring for the rules."""

@@ -42,6 +42,8 @@ CHUNK_RAYS = 1 << 15          # rays filtered / block-walked / allocated togethe
 VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
 MIN_STEPS = 16
 MIN_ROWS = 256
+MIN_VISITS = 1 << 14          # a miss op has at least max(8, MIN_VISITS // M) rows (the long-ray tail is small)
+MIN_NDT_SLOTS = 256
 NDT_FRACTION = 8              # miss op: room for N*M/8 visits that need the NDT likelihood (grows on overflow)
 
 _SEEN_SIGNATURES: set = set()
@@ -217,10 +219,10 @@ class _Driver:
         C = L.occ.shape[0]
         p = self.p
         if kind == "miss":
-            n = next_pow2(len(rows), MIN_ROWS)
+            n = next_pow2(len(rows), max(8, MIN_VISITS // ms))
             pad = _padder(n)
             pos = rows - op[3]
-            k = max(MIN_ROWS, n * ms // op[4])
+            k = max(MIN_NDT_SLOTS, n * ms // op[4])
             _count_compile(self.acc, "miss_op", C, n, ms, k, entry.shape[0], self.grid_host.axis_table.shape[0],
                            self.grid_host.grid.shape[0], p)
             occ, miss, trav, entry, err = B.miss_op(

@@ -40,7 +40,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 from ftjax.mapping import rules
@@ -60,50 +59,59 @@ def _ray_length(start, end):
     return jnp.sqrt(l2 + no_fma(d[..., 2] * d[..., 2]))
 
 
+def _read(L: Layers, names, idx, pred):
+    """Gather `names` of L at idx as a separate computation (a `lax.cond`, which XLA never fuses).
+
+    If the gathers were fused into the following scatters, every layer written in one step while another reads
+    it would need a full copy per ray (cost O(capacity) instead of O(M)). `optimization_barrier` does not help:
+    XLA:CPU strips it before fusion. `pred` is any runtime bool; both branches read the same rows.
+    """
+    def get(L):
+        return tuple(getattr(L, n)[idx] for n in names)
+    return lax.cond(pred, get, get, L)
+
+
 def _set(arr, idx, val):
     # Out-of-range indices (padding mapped to C) are dropped; a ray's indices are distinct.
     return arr.at[idx].set(val, mode="drop")
 
 
 def _ray_step(params: MapParams, L: Layers, last_exit, ray):
-    (start, end, keys, enter, exit_, vidx, skey, sidx, it, do_hit) = ray
+    (start, end, keys, enter, exit_, n_walked, vidx, skey, sidx, it, do_hit) = ray
     C = L.occ.shape[0]
     ok = vidx >= 0
     gi = jnp.where(ok, vidx, 0)
     si = jnp.where(ok, vidx, C)
 
     # ---- misses of the walked voxels (all distinct) ----
-    occ = L.occ[gi]
-    count = L.count[gi]
+    # All reads happen before any write, in a separate computation (see _read).
+    occ, count, coord, cov, miss0, trav0 = _read(L, ("occ", "count", "mean_coord", "cov", "miss", "trav"), gi,
+                                                 do_hit)
     if params.ndt:
-        cov = L.cov[gi]
-        mean_pos = rules.mean_decode(L.mean_coord[gi], params.resolution) + voxel_centre(keys, params)
+        mean_pos = rules.mean_decode(coord, params.resolution) + voxel_centre(keys, params)
         occ_new, is_miss = rules.miss_update(occ, cov, mean_pos, count, start[None, :], end[None, :], params)
     else:
         occ_new, is_miss = rules.occupancy_miss(occ, params), jnp.ones(occ.shape, bool)
     L = L.replace(occ=_set(L.occ, si, occ_new))
     if params.ndt_tm:
-        L = L.replace(miss=_set(L.miss, si, L.miss[gi] + is_miss.astype(jnp.uint32)))
+        L = L.replace(miss=_set(L.miss, si, miss0 + is_miss.astype(jnp.uint32)))
     if params.traversal:
-        L = L.replace(trav=_set(L.trav, si, rules.traversal_add(L.trav[gi], enter, exit_)))
-    n_ok = jnp.sum(ok.astype(jnp.int32))
-    last_walked = exit_[jnp.maximum(n_ok - 1, 0)]
-    last_exit = jnp.where(n_ok > 0, last_walked, last_exit)
+        L = L.replace(trav=_set(L.trav, si, rules.traversal_add(trav0, enter, exit_)))
+    # OHM's last_exit_range: the exit of the last voxel this ray walked, else the previous ray's (quirk).
+    last_walked = exit_[jnp.maximum(n_walked - 1, 0)]
+    last_exit = jnp.where(n_walked > 0, last_walked, last_exit)
 
     # ---- hit on the sample voxel ----
     hi = jnp.where(do_hit, sidx, 0)
     hs = jnp.where(do_hit, sidx, C)
-    occ0 = L.occ[hi]
-    count0 = L.count[hi]
-    coord0 = L.mean_coord[hi]
+    occ0, count0, coord0, cov0, hit0, miss0, imean0, icov0, trav0 = _read(
+        L, ("occ", "count", "mean_coord", "cov", "hit", "miss", "imean", "icov", "trav"), hi, do_hit)
     centre = voxel_centre(skey, params)
     if params.ndt:
-        cov0 = L.cov[hi]
         mean_pos = rules.mean_decode(coord0, params.resolution) + centre
         if params.ndt_tm:
-            h_new, m_new = rules.hit_miss_on_hit(L.hit[hi], L.miss[hi], cov0, occ0, mean_pos, count0, start, end,
-                                                 params)
-            im, ic = rules.intensity_on_hit(L.imean[hi], L.icov[hi], occ0, it, count0, params)
+            h_new, m_new = rules.hit_miss_on_hit(hit0, miss0, cov0, occ0, mean_pos, count0, start, end, params)
+            im, ic = rules.intensity_on_hit(imean0, icov0, occ0, it, count0, params)
             L = L.replace(hit=_set(L.hit, hs, h_new), miss=_set(L.miss, hs, m_new),
                           imean=_set(L.imean, hs, im), icov=_set(L.icov, hs, ic))
         S, adjusted, reset = rules.cov_hit(cov0, occ0, end, mean_pos, count0, params)
@@ -117,7 +125,7 @@ def _ray_step(params: MapParams, L: Layers, last_exit, ray):
     L = L.replace(occ=_set(L.occ, hs, occ1), mean_coord=_set(L.mean_coord, hs, coord1),
                   count=_set(L.count, hs, n_eff + jnp.uint32(1)))
     if params.traversal:
-        L = L.replace(trav=_set(L.trav, hs, L.trav[hi] + (_ray_length(start, end) - last_exit).astype(F32)))
+        L = L.replace(trav=_set(L.trav, hs, trav0 + (_ray_length(start, end) - last_exit).astype(F32)))
     return L, last_exit
 
 
@@ -126,7 +134,8 @@ def _secondary_step(L: Layers, sec):
     C = L.occ.shape[0]
     gi = jnp.where(do, idx, 0)
     si = jnp.where(do, idx, C)
-    m2, rq, cnt = rules.secondary_add(L.sec_m2[gi], L.sec_range_q[gi], L.sec_count[gi], rng)
+    m2, rq, cnt = _read(L, ("sec_m2", "sec_range_q", "sec_count"), gi, do)
+    m2, rq, cnt = rules.secondary_add(m2, rq, cnt, rng)
     return L.replace(sec_m2=_set(L.sec_m2, si, m2), sec_range_q=_set(L.sec_range_q, si, rq),
                      sec_count=_set(L.sec_count, si, cnt))
 
@@ -141,7 +150,9 @@ def apply_exact(layers: Layers, filt: FilteredRays, walk: Walk, visit_idx, sampl
     visit_idx = jnp.where(walk.valid, jnp.asarray(visit_idx, jnp.int32), -1)
     sample_idx = jnp.asarray(sample_idx, jnp.int32)
     do_hit = filt.valid & ~filt.clipped_end & (sample_idx >= 0)
-    rays = (filt.start, filt.end, walk.keys, walk.enter, walk.exit, visit_idx, jnp.asarray(sample_key, jnp.int32),
+    n_walked = jnp.where(filt.valid, walk.n_visits, 0)
+    rays = (filt.start, filt.end, walk.keys, walk.enter, walk.exit, n_walked, visit_idx,
+            jnp.asarray(sample_key, jnp.int32),
             sample_idx, jnp.asarray(intensity, F32), do_hit)
 
     def body(carry, ray):

@@ -3,16 +3,21 @@
 Interface changes relative to the task brief (for M2): none in signatures. Additions:
   * `MapParams.region_size` (double, `region_dim * resolution`, OHM's region spatial size),
   * `no_fma(x)` / `fdiv(x, y)`: the barriers every jnp rule uses for OHM-exact float arithmetic (see below),
-  * `walk_rays(..., ray_valid=None)` accepts an optional [N] bool mask (invalid rays: no visits, no overflow).
+  * `walk_rays(..., exclude_end, ray_valid=None, region_dim=32)`: an optional [N] bool mask (invalid rays: no
+    visits, no overflow) and OHM's region edge (static; the start-voxel centre is computed in OHM's order).
+  * `apply_exact(...)` takes `sec_range` ([N] float64, length of the unclipped ray) after `sec_idx`; the full
+    argument list is in `ftjax/mapping/exact.py`'s module docstring.
 
 Why the barriers: XLA (CPU and GPU) is not IEEE-faithful to the written expression. (1) It contracts `a*b + c`
 into a fused multiply-add, which rounds once instead of twice. (2) Its algebraic simplifier rewrites divisions:
 `x / c` (constant or broadcast scalar) becomes `x * (1/c)`, `1 / (x / y)` becomes `y / x`, `(a/b)/c` becomes
-`a/(b*c)`. OHM's CPU code (and numpy) round every operation as written, so any of these can change the last
-bit, and near a voxel face or a quantisation step that bit moves a key or a stored float32. `no_fma(p)`
-returns p unchanged but through integer bit operations the compiler cannot see through, so the product is
-rounded on its own; `fdiv(x, y)` is a true IEEE division (the divisor goes through a data-dependent select that cannot be
-constant-folded, and the numerator through `no_fma`).
+`a/(b*c)`. (3) It folds constant chains, `(x + c1) + c2` -> `x + (c1 + c2)`. OHM's CPU code (and numpy)
+round every operation as written, so any of these can change the last bit, and near a voxel face or a
+quantisation step that bit moves a key or a stored float32. `no_fma(p)` returns p unchanged but through
+integer bit operations the compiler cannot see through, so the product (or any intermediate, against (3)) is
+rounded on its own; `fdiv(x, y)` is a true IEEE division (the divisor goes through a data-dependent select
+that cannot be constant-folded, and the numerator through `no_fma`). Checked by the tests: keys, walk and
+rules are bit-identical to the numpy reference (`../shared/reference/ohm_ref.py`) under jit.
 """
 from __future__ import annotations
 

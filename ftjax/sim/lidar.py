@@ -15,8 +15,9 @@ Sensor model (`VLP16`):
 * Dual returns (strongest + last, as nebula's `/velodyne_points_dual`): a beam is *partly blocked* when its first
   echo is inside a permeable volume or its footprint (radius `aperture + divergence/2 × r`) straddles the edge of
   a thin object. Such a beam gives a second, farther echo (the next surface or volume event along the ray) with
-  probability `p_dual_volume` / `p_dual_edge` when the two echoes are `dual_min_separation` to
-  `dual_max_separation` apart (closer echoes merge into one; a farther one is too weak after the split). The
+  probability `p_dual_volume` / `p_dual_edge` × min(1, (separation - dual_min_separation) / dual_ramp) when
+  the two echoes are `dual_min_separation` to `dual_max_separation` apart (closer echoes merge into one; a
+  farther one is too weak after the split). The
   near echo gets return_type 1, the far one return_type 2 and secondary = 1; single echoes return_type 3.
 
 The caster (`cast_scan`) is one jit-compiled function of fixed shapes: beams [B] in chunks of 160 that point
@@ -27,7 +28,7 @@ object table is padded to a size bucket; sensor numbers are traced, not static. 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
 
@@ -58,6 +59,7 @@ class CastParams(NamedTuple):
     falloff_range: jax.Array
     dual_min_separation: jax.Array
     dual_max_separation: jax.Array
+    dual_ramp: jax.Array
     p_dual_volume: jax.Array
     p_dual_edge: jax.Array
 
@@ -75,19 +77,20 @@ class VLP16:
     n_azimuth: int = 1800
     rate_hz: float = 10.0
     firing_dt: float = 2.304e-6
-    min_range: float = 0.4
+    min_range: float = 0.3
     max_range: float = 100.0
     range_noise: float = 0.002
     dropout: float = 0.002
     beam_divergence: float = 0.003
-    aperture_radius: float = 0.004
+    aperture_radius: float = 0.006
     intensity_scale: float = 135.0
     intensity_noise: float = 2.0
     falloff_range: float = 35.0
-    dual_min_separation: float = 1.0
-    dual_max_separation: float = 12.0
-    p_dual_volume: float = 0.35
-    p_dual_edge: float = 0.5
+    dual_min_separation: float = 1.2
+    dual_max_separation: float = 15.0
+    dual_ramp: float = 0.8
+    p_dual_volume: float = 1.0
+    p_dual_edge: float = 1.0
 
     def cast_params(self) -> CastParams:
         return CastParams(**{f: jnp.asarray(getattr(self, f), _F) for f in CastParams._fields})
@@ -154,6 +157,7 @@ def _cull_bounds(world: World):
 
 #: object-table sizes (terrain slot included) are padded up to one of these, so that worlds of similar size
 #: share one compilation of the caster
+TERRAIN_WAVES = 6
 OBJECT_BUCKETS = (32, 64, 128, 256, 384, 512, 768, 1024, 1536, 2048, 3072, 4096)
 
 
@@ -185,8 +189,13 @@ def world_geometry(world: World) -> dict:
         cull_pts=jnp.asarray(cat(np.zeros((_N_CULL, 3)), pts), _F),
         cull_r=jnp.asarray(cat(-np.inf, rad), _F),                  # the terrain is never a candidate
     )
-    terr = dict(amp=jnp.asarray(world.terr_amp, _F), freq=jnp.asarray(world.terr_freq, _F),
-                phase=jnp.asarray(world.terr_phase, _F), plane=jnp.asarray(world.terr_plane, _F),
+    # terrain waves padded with zero-amplitude ones to a fixed count (one compilation for all worlds)
+    kw = max(TERRAIN_WAVES, len(world.terr_amp))
+    padw = kw - len(world.terr_amp)
+    terr = dict(amp=jnp.asarray(np.concatenate([world.terr_amp, np.zeros(padw)]), _F),
+                freq=jnp.asarray(np.concatenate([world.terr_freq, np.zeros((padw, 2))]), _F),
+                phase=jnp.asarray(np.concatenate([world.terr_phase, np.zeros(padw)]), _F),
+                plane=jnp.asarray(world.terr_plane, _F),
                 bound=jnp.asarray(world.terrain_bound + 1e-3, _F))
     return dict(obj=obj, terrain=terr)
 
@@ -243,10 +252,29 @@ def _cylinder_intervals(lo, ld):
     return jnp.where(hit, t_in, INF), jnp.where(hit, t_out, -INF), m2
 
 
+def _sincos(x):
+    """sin and cos of float32 x by quadrant reduction and short polynomials (|error| < 1e-6 for |x| < 1e4).
+    XLA's CPU cos is a scalar call (~10 ns); this is a few vectorised multiply-adds, and the terrain march
+    evaluates millions of them per scan."""
+    k = jnp.round(x * _F(2.0 / np.pi))
+    r = (x - k * _F(1.5707963705062866)) - k * _F(-4.371139000186243e-08)   # Cody-Waite: pi/2 = hi + lo
+    r2 = r * r
+    sin_r = r * (1.0 + r2 * (-1.0 / 6 + r2 * (1.0 / 120 + r2 * (-1.0 / 5040 + r2 * (1.0 / 362880)))))
+    cos_r = 1.0 + r2 * (-0.5 + r2 * (1.0 / 24 + r2 * (-1.0 / 720 + r2 * (1.0 / 40320 - r2 * (1.0 / 3628800)))))
+    q = k.astype(jnp.int32) & 3
+    sin_x = jnp.where(q == 0, sin_r, jnp.where(q == 1, cos_r, jnp.where(q == 2, -sin_r, -cos_r)))
+    cos_x = jnp.where(q == 0, cos_r, jnp.where(q == 1, -sin_r, jnp.where(q == 2, -cos_r, sin_r)))
+    return sin_x, cos_x
+
+
+def _cos(x):
+    return _sincos(x)[1]
+
+
 def _terrain_h(terr, x, y):
     ph = x[..., None] * terr["freq"][:, 0] + y[..., None] * terr["freq"][:, 1] + terr["phase"]
     c, sx, sy = terr["plane"][0], terr["plane"][1], terr["plane"][2]
-    return c + sx * x + sy * y + jnp.sum(terr["amp"] * jnp.cos(ph), -1)
+    return c + sx * x + sy * y + jnp.sum(terr["amp"] * _cos(ph), -1)
 
 
 def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=4, n_secant=3):
@@ -276,7 +304,7 @@ def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=4, n_secant=3):
     q = d[:, 0:1] * fx + d[:, 1:2] * fy
     step = ((tb - ta) / n_march)[:, None]
     x0 = p0 + q * ta[:, None]
-    c_prev, c_cur, two_cos = jnp.cos(x0), jnp.cos(x0 + q * step), 2.0 * jnp.cos(q * step)
+    c_prev, c_cur, two_cos = _cos(x0), _cos(x0 + q * step), 2.0 * _cos(q * step)
     waves = [c_prev, c_cur]
     for _ in range(n_march - 1):
         c_prev, c_cur = c_cur, two_cos * c_cur - c_prev
@@ -300,7 +328,9 @@ def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=4, n_secant=3):
         return (jnp.where(under, lo_, mid), jnp.where(under, mid, hi_), jnp.where(under, flo_, fm),
                 jnp.where(under, fm, fhi_))
 
-    lo, hi, flo, fhi = jax.lax.fori_loop(0, n_bisect, bisect, (lo, hi, flo, fhi))
+    st = (lo, hi, flo, fhi)
+    for i in range(n_bisect):   # unrolled: XLA fuses the whole refinement into a few loops over the beams
+        st = bisect(i, st)
 
     def secant(_, st):
         lo_, hi_, flo_, fhi_ = st
@@ -313,16 +343,25 @@ def _terrain_event(terr, o, d, tmax, n_march=12, n_bisect=4, n_secant=3):
         return (jnp.where(under, lo_, m), jnp.where(under, m, hi_), jnp.where(under, flo_, fm),
                 jnp.where(under, fm, fhi_))
 
-    lo, hi, flo, fhi = jax.lax.fori_loop(0, n_secant, secant, (lo, hi, flo, fhi))
+    for i in range(n_secant):
+        st = secant(i, st)
+    lo, hi, flo, fhi = st
     den = flo - fhi
     t = jnp.where(jnp.abs(den) > 0, lo + (hi - lo) * flo / jnp.where(jnp.abs(den) > 0, den, 1.0), hi)
     t = jnp.clip(t, lo, hi)
     return jnp.where(found & (first > 0), t, jnp.where(found, ta, INF))
 
 
+@jax.jit
+def terrain_ranges(terr, origins, dirs, tmax):
+    """Range of each ray to the terrain: [B] float32 m (inf: no hit). A separate executable: traced inside the
+    caster, XLA's fusion of the march with its consumers cost about twice as much CPU time."""
+    return _terrain_event(terr, origins, dirs, tmax)
+
+
 def _terrain_normal(terr, x, y):
     ph = x[..., None] * terr["freq"][:, 0] + y[..., None] * terr["freq"][:, 1] + terr["phase"]
-    g = -jnp.sin(ph) * terr["amp"]
+    g = -_sincos(ph)[0] * terr["amp"]
     gx = terr["plane"][1] + jnp.sum(g * terr["freq"][:, 0], -1)
     gy = terr["plane"][2] + jnp.sum(g * terr["freq"][:, 1], -1)
     n = jnp.stack([-gx, -gy, jnp.ones_like(gx)], -1)
@@ -422,7 +461,10 @@ def _echoes(geom, sensor: CastParams, o, d, near, beam_idx, seed):
     p_dual = jnp.where(perm1, sensor.p_dual_volume, jnp.where(edge, sensor.p_dual_edge, 0.0))
     tmax = sensor.max_range
     valid1 = (t1 >= sensor.min_range) & (t1 < tmax)
-    dual = ((uni(2) < p_dual) & (t2 - t1 >= sensor.dual_min_separation) & (t2 - t1 <= sensor.dual_max_separation)
+    # echoes just past the minimum separation are hard to tell apart: ramp the chance up over `dual_ramp` m
+    sep = t2 - t1
+    p_dual = p_dual * jnp.clip((sep - sensor.dual_min_separation) / sensor.dual_ramp, 0.0, 1.0)
+    dual = ((uni(2) < p_dual) & (sep >= sensor.dual_min_separation) & (sep <= sensor.dual_max_separation)
             & (t2 < tmax) & valid1)
 
     def incidence(tid, t, stream):
@@ -469,7 +511,7 @@ def _near_group(geom, o, d, cand, beam_idx, t_ground, seed):
     m, c, _ = o.shape
     k = cand.shape[1]
     b = m * c
-    ev, t_out, margin = _object_events(geom["obj"], o, d, cand, beam_idx, seed)
+    ev, t_out, margin = jax.lax.optimization_barrier(_object_events(geom["obj"], o, d, cand, beam_idx, seed))
     full = lambda first, rest: jnp.concatenate([first.reshape(b, 1), rest.reshape(b, k)], axis=1)
     ids = jnp.concatenate([jnp.zeros((b, 1), jnp.int32),
                            jnp.broadcast_to(cand[:, None], (m, c, k)).reshape(b, k)], axis=1)
@@ -481,7 +523,7 @@ def _near_group(geom, o, d, cand, beam_idx, t_ground, seed):
 #: default candidate capacities: ((chunks, candidates each), ...) for the busiest chunks first, then the
 #: candidates of every remaining chunk. Most chunks see one or two objects; the few looking along the ground
 #: through the whole forest see dozens.
-DEFAULT_CAPS = ((12, 64), (36, 16), 6)
+DEFAULT_CAPS = ((24, 64), (48, 16), 6)
 
 
 def _tiers(caps, n, s1):
@@ -498,10 +540,12 @@ def _tiers(caps, n, s1):
 
 
 @partial(jax.jit, static_argnames=("chunk", "caps"))
-def cast_scan(geom, sensor: CastParams, origins, dirs, seed, chunk: int = 160, caps: tuple = DEFAULT_CAPS):
+def cast_scan(geom, sensor: CastParams, origins, dirs, seed, t_ground=None, chunk: int = 160,
+              caps: tuple = DEFAULT_CAPS):
     """Cast one scan. origins, dirs: [B, 3] float32 (world m; unit), ordered so that each consecutive `chunk`
     of beams points in a narrow cone (the culling groups them); B a multiple of `chunk`. seed: uint32 (free
-    paths, noise, dual draws: everything random is a hash of (seed, beam, object, stream)).
+    paths, noise, dual draws: everything random is a hash of (seed, beam, object, stream)). t_ground: [B]
+    `terrain_ranges` of the rays, when computed beforehand (faster on a CPU: see there).
 
     caps (see DEFAULT_CAPS): chunks are sorted by their number of candidate objects and cast in tiers, the
     busiest `caps[0][0]` against up to `caps[0][1]` candidates each, and so on; the rest against `caps[-1]`.
@@ -519,7 +563,9 @@ def cast_scan(geom, sensor: CastParams, origins, dirs, seed, chunk: int = 160, c
     d = dirs.reshape(n, chunk, 3)
     score, count = _cull(geom["obj"], o, d, sensor.max_range)
     beam_idx = jnp.arange(b, dtype=jnp.uint32).reshape(n, chunk)
-    t_ground = _terrain_event(geom["terrain"], origins, dirs, sensor.max_range).reshape(n, chunk)
+    if t_ground is None:
+        t_ground = _terrain_event(geom["terrain"], origins, dirs, sensor.max_range)
+    t_ground = t_ground.reshape(n, chunk)
     rank = jnp.argsort(-count)
     near, need = None, []
     for start, stop, k in _tiers(caps, n, s1):
@@ -542,10 +588,11 @@ def cast_with_growth(geom, sensor: VLP16, origins, dirs, seed: int, chunk: int =
     o = jnp.asarray(origins, _F)
     d = jnp.asarray(dirs, _F)
     params = sensor.cast_params()
+    t_ground = terrain_ranges(geom["terrain"], o, d, params.max_range)
     n = len(origins) // chunk
     s1 = int(geom["obj"]["kind"].shape[0])
     while True:
-        out, need = cast_scan(geom, params, o, d, jnp.uint32(seed & 0xFFFFFFFF), chunk=chunk, caps=caps)
+        out, need = cast_scan(geom, params, o, d, jnp.uint32(seed & 0xFFFFFFFF), t_ground, chunk=chunk, caps=caps)
         need = [int(v) for v in np.asarray(need)]
         tiers = _tiers(caps, n, s1)
         over = [i for i, (t, nd) in enumerate(zip(tiers, need)) if nd > t[2]]

@@ -195,7 +195,9 @@ def simulate(world: World, path: DrivePath, duration: float, sensor: VLP16 | Non
     points = {n: (np.concatenate([c[n] for c in chunks]) if chunks else np.zeros(0)) for n in POINT_FIELDS}
     stats = dict(scans=n_scans, beams_per_scan=sensor.n_beams, points=int(offsets[-1]),
                  beams_with_echo=n_valid, beams_dual=n_dual,
-                 dual_fraction=n_dual / max(1, n_scans * sensor.n_beams),
+                 # as the real VLP-16 figure (1.2 %): beams with two distinct echoes among beams with an echo
+                 dual_fraction=n_dual / max(1, n_valid),
+                 dual_fraction_all_beams=n_dual / max(1, n_scans * sensor.n_beams),
                  collisions=len(drv.collisions), cast_s=round(t_cast, 3), drive_s=round(t_drive, 3),
                  total_s=round(_time.perf_counter() - t_start, 3), candidate_caps=list(caps))
     return Recording(world=world, sensor=sensor, mount=mount, robot=robot, seed=seed, scan_stamps=stamps,

@@ -261,7 +261,8 @@ def drive(world: World, path: Path, duration: float, robot: Robot | None = None)
             else:
                 # detour: a waypoint beside the obstacle, on the side the waypoint lies
                 c = world.center[hit, :2]
-                side = np.sign(np.cross(np.r_[np.cos(yaw), np.sin(yaw)], c - xy)) or 1.0
+                rel = c - xy
+                side = np.sign(np.cos(yaw) * rel[1] - np.sin(yaw) * rel[0]) or 1.0
                 lateral = np.array([-np.sin(yaw), np.cos(yaw)]) * -side
                 wps.insert(0, xy + 1.2 * lateral + 0.8 * np.array([np.cos(yaw), np.sin(yaw)]))
                 tgts.insert(0, False)

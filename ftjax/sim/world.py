@@ -21,7 +21,7 @@ numpy Generator (deterministic for a seed).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -79,7 +79,7 @@ class SceneSpec:
     bramble_density: tuple = (14.0, 28.0)
     grass: float = 16
     grass_radius: tuple = (1.0, 3.5)
-    grass_height: tuple = (0.25, 0.8)
+    grass_height: tuple = (0.15, 0.5)     # tops well below the lidar (0.7 m): the robot drives over grass
     grass_density: tuple = (2.0, 5.0)
     terrain_waves: int = 6
     terrain_amplitude: float = 0.25       # m, rms-ish height of the bumps

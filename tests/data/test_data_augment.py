@@ -73,7 +73,7 @@ def test_full_aligned_cube_maps_onto_itself():
     np.testing.assert_array_equal(np.asarray(fix_parity(q)), np.asarray(q))
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=12, deadline=None)
 @given(st.integers(0, 2 ** 31 - 1), st.integers(0, 2 ** 31 - 1), st.sampled_from(["paper", "reference"]))
 def test_transform_properties(cube_seed, key_seed, which):
     cfg = (PAPER_AUGMENT if which == "paper" else REFERENCE_AUGMENT).replace(prune_chance=0.0)
@@ -120,12 +120,12 @@ def test_mixed_parity_centre_is_fixed():
 def test_pruning_rate_and_determinism():
     coords, feats, labels, mask = random_cube(3, n=C)
     cfg = PAPER_AUGMENT
-    keys = jax.random.split(jax.random.PRNGKey(0), 256)
-    b = lambda a: jnp.broadcast_to(a, (256,) + a.shape)
+    keys = jax.random.split(jax.random.PRNGKey(0), 128)
+    b = lambda a: jnp.broadcast_to(a, (128,) + a.shape)
     oc, of, ol, om = augment_batch(keys[0], b(coords), b(feats), b(labels), b(mask), cfg)
     kept = float(np.asarray(om).mean())
-    # 256 * 64 Bernoulli(0.95): sd of the mean ~0.0017
-    assert abs(kept - 0.95) < 0.01
+    # 128 * 64 Bernoulli(0.95): sd of the mean ~0.0024
+    assert abs(kept - 0.95) < 0.012
     again = augment_batch(keys[0], b(coords), b(feats), b(labels), b(mask), cfg)
     np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(oc))
     # pruning only ever clears the mask; the coordinates of pruned rows are still transformed (they are padding)

@@ -155,3 +155,15 @@ def test_fold_data_scaler_on_training_cubes_only():
     np.testing.assert_allclose(fd.test[0].features, transform_np(fd.scaler, by_id[9].features))
     c0 = cubes[splits[1].val[0]]
     np.testing.assert_array_equal(fd.val[0].coords, by_id[c0.scene].keys[c0.indices])
+
+
+def test_real_sample_cubes_match_reference_counts(shared):
+    """spec/learning.md §9: the real 426-voxel sample gives 0 cubes at the paper threshold (150) and six cubes of
+    27/147/62/37/27/58 voxels, all traversable-only, at the reference test config's 20."""
+    from ftjax.io.foresttrav_csv import read_scene_csv
+
+    lc = read_scene_csv(shared("data", "foresttrav_samples", "lfe_hl_subsample.csv"))
+    assert reference_cubes(lc.cloud.coords) == []
+    cubes = reference_cubes(lc.cloud.coords, min_count=20)
+    assert [c.count for c in cubes] == [27, 147, 62, 37, 27, 58]
+    assert all(set(lc.label[c.indices].tolist()) == {1} for c in cubes)

@@ -165,6 +165,19 @@ def test_io_bad_all_nan_clouds(tmp_path):
     assert "all 120 points are NaN/Inf (120)" in msg
 
 
+def test_io_bad_float32_absolute_times(tmp_path):
+    """Absolute epoch times in a float32 field resolve ~128 s: refused rather than mis-de-skewed."""
+    def cloud(seed):
+        c = _cloud(seed=seed)
+        c["time"] = (T0 * 1e-9 + c["time"].astype(np.float64)).astype(np.float32)
+        return c
+
+    p = _bag(tmp_path / "a.bag", cloud=cloud)
+    msg = _err(p)
+    assert "absolute times" in msg and "float32" in msg
+    assert len(BagSource(p, time_field=None).all_rays()) == 120
+
+
 def test_io_bad_cli_reports_one_message(tmp_path, capsys):
     junk = tmp_path / "junk.bag"
     junk.write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 64)

@@ -356,3 +356,33 @@ def test_io_bag_source_range_filter_counts(tmp_path):
     assert (c["nonfinite"], c["too_near"], c["too_far"], c["rays"]) == (1, 1, 1, 2)
     np.testing.assert_array_equal(rays.samples, [[1, 0, 1], [0, 2, 1]])
     np.testing.assert_array_equal(rays.intensity, [0, 0])  # no intensity field: zeros
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 60), n_distinct=st.integers(1, 8), ring=st.booleans(), seed=st.integers(0, 2**31 - 1))
+def test_io_bag_source_dedupe_property(n, n_distinct, ring, seed):
+    """_dedupe keeps exactly the first occurrence of every distinct (x, y, z, ring, time), in cloud order."""
+    from ftjax.io.bag_source import _dedupe
+
+    rng = np.random.default_rng(seed)
+    base_xyz = rng.normal(size=(n_distinct, 3))
+    base_xyz[0] = [0.0, -0.0, 1.0]  # -0.0 and 0.0 differ in bits: not merged with a +0.0 twin
+    pick = rng.integers(0, n_distinct, n)
+    d = {"xyz": base_xyz[pick].copy(), "time": rng.integers(0, 2, n).astype(np.float64) * 0.5}
+    if ring:
+        d["ring"] = rng.integers(0, 2, n).astype(np.int64)
+    idx = np.arange(n)
+    got = _dedupe(d, idx)
+    cols = [d["xyz"].view(np.int64)] + ([d["ring"][:, None]] if ring else []) + [d["time"].view(np.int64)[:, None]]
+    key = np.concatenate(cols, axis=1)
+    seen, want = set(), []
+    for i in range(n):
+        k = tuple(key[i])
+        if k not in seen:
+            seen.add(k)
+            want.append(i)
+    np.testing.assert_array_equal(got, want)

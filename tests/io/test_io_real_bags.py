@@ -90,7 +90,7 @@ def test_io_real_ouster_odometry_equals_tf(shared):
     assert np.ptp(a.origins[first, 0]) > 0.2
     # ROS2 (sqlite3) holds the same data
     _same(a, BagSource(shared(*OUSTER2), extrapolate=0.1).all_rays())
-    # default: points after the last pose are dropped and counted (OHM's loader does the same)
+    # default: points after the last pose (the third scan runs 0.1 s past it) are dropped and counted
     dflt = BagSource(path)
     n = len(dflt.all_rays())
     assert dflt.describe()["counts"]["outside_poses"] == len(a) - n > 100_000

@@ -250,3 +250,36 @@ def test_clipped_ray_end_is_free_and_plain_occupancy_mode():
     assert occ[0] == float(np.float32(np.float32(m + m) + m))
     assert 6 not in occ                                                     # nothing beyond 0.5 m
     assert (L.hit == 0).all() and (L.cov == 0).all()
+
+
+def test_map_clip_box():
+    # OHM Map.ClipBox: res 0.2, box [-1, 2]^3, plain occupancy mapper.
+    p = MapParams(resolution=0.2, ndt=False, ndt_tm=False, clip_box=(-1.0, -1.0, -1.0, 2.0, 2.0, 2.0))
+    half = 0.1
+
+    def overlaps_box(keys):
+        c = (keys + 0.5) * 0.2
+        return np.all((c + half >= -1.0) & (c - half <= 2.0), axis=1)
+
+    o = np.array([[-2.0, 0, 0], [0, -2, 0], [0, 0, 3]])
+    s = np.array([[3.0, 0, 0], [0, 3, 0], [0, 0, -2]])
+    keys, L, _ = run_exact(o, s, [0, 0, 0], [0, 0, 0], p, max_steps=64)
+    assert len(keys) > 0 and (L.occ < p.threshold_value).all() and overlaps_box(keys).all()
+    keys, L, _ = run_exact(o, np.zeros((3, 3)), [0, 0, 0], [0, 0, 0], p, max_steps=64)
+    target = (keys == 0).all(axis=1)
+    assert target.sum() == 1 and L.occ[target][0] >= p.threshold_value
+    assert (L.occ[~target] < p.threshold_value).all() and overlaps_box(keys).all()
+
+
+def test_stale_last_exit_traversal_quirk():
+    # A ray that walks nothing (start and end in one voxel) adds |z - s| - (previous ray's last exit range) to its
+    # sample voxel's traversal, as OHM's RayMapperNdt does (spec §4.3). The carried value crosses batches.
+    o = np.array([[0.05, 0.05, 0.05], [3.01, 3.01, 3.01]])
+    s = np.array([[1.05, 0.05, 0.05], [3.02, 3.02, 3.03]])
+    for batches in (1, 2):
+        keys, L, last_exit = run_exact(o, s, [1, 1], [0, 0], P_B, max_steps=64, batches=batches)
+        j = np.flatnonzero((keys == 30).all(axis=1))[0]
+        d = s[1] - o[1]
+        want = np.float32(np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]) - last_exit)
+        assert abs(last_exit - 0.95) < 1e-12
+        assert L.trav[j] == want and want < 0

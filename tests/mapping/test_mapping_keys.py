@@ -100,3 +100,19 @@ def test_voxel_centre_matches_ohm_ref(ohm_ref):
     # and the centre lies in its own voxel
     k2, _ = point_to_key_np(c_np, P)
     assert np.array_equal(k2, keys)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis.extra import numpy as hnp  # noqa: E402
+
+
+@settings(max_examples=30, deadline=None)
+@given(hnp.arrays(np.float64, (64, 3), elements=st.floats(-100.0, 100.0, allow_nan=False, width=64)))
+def test_keys_property_jit_numpy_and_floor(pts):
+    k_np, v_np = point_to_key_np(pts, P)
+    k_j, v_j = (np.asarray(a) for a in _key_jit(pts))
+    assert np.array_equal(k_np, k_j) and v_np.all() and v_j.all()
+    # within one voxel of floor(p/res), exactly floor away from region faces; the centre maps back to the key
+    fl = np.floor(pts / P.resolution)
+    assert (np.abs(k_np - fl) <= 1).all()
+    assert np.array_equal(point_to_key_np(voxel_centre_np(k_np, P), P)[0], k_np)

@@ -162,32 +162,97 @@ def _build_voxel(samples, centre, params):
     return jax.lax.scan(body, init, samples)[0]
 
 
-def test_ndt_miss_planar():
-    # OHM Ndt.MissPlanar: res 2, hit 0.55, miss 0.45, a = 1, sigma_s 0.05, 10000 samples on z = 1 in voxel 0.
-    p = MapParams(resolution=2.0, hit_prob=0.55, miss_prob=0.45, adaptation_rate=1.0, sensor_noise=0.05)
-    rng = np.random.default_rng(1153297050)
-    samples = np.stack([rng.uniform(0.01, 1.99, 10000), rng.uniform(0.01, 1.99, 10000), np.ones(10000)], 1)
+_MISS_P = MapParams(resolution=2.0, hit_prob=0.55, miss_prob=0.45, adaptation_rate=1.0, sensor_noise=0.05)
+
+
+def _ndt_miss_probabilities(samples, rays):
+    """OHM testNdtMiss: fill voxel (0,0,0) of a 2 m map with `samples`, then for each test ray the probability
+    of the occupancy *change* of one miss from the same initial state."""
+    p = _MISS_P
     centre = np.array([1.0, 1.0, 1.0])
     S, occ, coord, n = _build_voxel(samples, centre, p)
-    assert int(n) == 10000
+    assert int(n) == len(samples)
     mean = np.asarray(J.mean_decode(coord, 2.0)) + centre
-    rays = [((1, 1, 5), (1, 1, -5), 0.004, 0.001), ((1, 1, -5), (1, 1, 5), 0.004, 0.001),
-            ((-5, 1, 0.25), (5, 1, 0.25), 0.5, 0.001), ((1, 5, 1.01), (1, -5, 1.01), 0.5, 0.001),
-            ((-5, 1, 2), (5, 1, 1), 0.5, 0.001), ((-5, 1, 2), (5, 1, 0.5), 0.234, 0.02)]
     s = np.array([r[0] for r in rays], float)
     e = np.array([r[1] for r in rays], float)
-    occ_b = jnp.broadcast_to(occ, (len(rays),))
-    new, _ = J.miss_update(occ_b, jnp.broadcast_to(S, (len(rays), 6)), np.broadcast_to(mean, (len(rays), 3)),
-                               jnp.broadcast_to(n, (len(rays),)), s, e, p)
-    dv = np.asarray(new) - np.asarray(occ_b)
-    prob = 1 - 1 / (1 + np.exp(dv.astype(np.float64)))
+    k = len(rays)
+    args = (jnp.broadcast_to(occ, (k,)), jnp.broadcast_to(S, (k, 6)), np.broadcast_to(mean, (k, 3)),
+            jnp.broadcast_to(n, (k,)), s, e)
+    new, _ = J.miss_update(*args, p)
+    dv = np.asarray(new) - np.asarray(args[0])
+    # the increment used by the batched miss phase agrees with the sequential rule
+    inc, _ = J.miss_increment(*args, p)
+    assert np.array_equal(np.maximum(p.vmin, np.asarray(args[0]) + np.asarray(inc)), np.asarray(new))
+    return 1 - 1 / (1 + np.exp(dv.astype(np.float64)))
+
+
+def _check(rays, prob):
     for (_, _, want, tol), got in zip(rays, prob):
         assert abs(got - want) <= tol, (got, want)
-    # the increment used by the batched miss phase agrees with the sequential rule
-    inc, _ = J.miss_increment(occ_b, jnp.broadcast_to(S, (len(rays), 6)), np.broadcast_to(mean, (len(rays), 3)),
-                                  jnp.broadcast_to(n, (len(rays),)), s, e, p)
-    batched = np.maximum(p.vmin, np.asarray(occ_b) + np.asarray(inc))
-    assert np.array_equal(batched, np.asarray(new))
+
+
+class _OhmRng:
+    """OHM's test sample generator: libstdc++ `std::default_random_engine` (minstd_rand0) feeding
+    `uniform_real_distribution<double>` (generate_canonical with two 31-bit draws), so the voxel is filled with
+    the same samples OHM's Ndt.* tests use."""
+
+    def __init__(self, seed=1153297050):
+        self.x = seed % 2147483647 or 1
+
+    def _next(self):
+        self.x = (16807 * self.x) % 2147483647
+        return self.x
+
+    def uniform(self, a, b):
+        r = 2147483646.0
+        u = (float(self._next() - 1) + float(self._next() - 1) * r) / (r * r)
+        return (b - a) * min(u, np.nextafter(1.0, 0.0)) + a
+
+
+def test_ndt_miss_planar():
+    # OHM Ndt.MissPlanar: res 2, hit 0.55, miss 0.45, a = 1, sigma_s 0.05, 10000 samples on z = 1 in voxel 0.
+    g = _OhmRng()
+    samples = np.array([(g.uniform(0.01, 1.99), g.uniform(0.01, 1.99), 1.0) for _ in range(10000)])
+    # (start, end, expected, tolerance of spec §7.1); measured here: 0.00403, 0.00403, 0.5, 0.49986, 0.5, 0.2462
+    rays = [((1, 1, 5), (1, 1, -5), 0.004, 0.001), ((1, 1, -5), (1, 1, 5), 0.004, 0.001),
+            ((-5, 1, 0.25), (5, 1, 0.25), 0.5, 0.001), ((1, 5, 1.01), (1, -5, 1.01), 0.5, 0.001),
+            ((-5, 1, 2), (5, 1, 1), 0.5, 0.001), ((-5, 1, 2), (5, 1, 0.5), 0.23, 0.02)]
+    _check(rays, _ndt_miss_probabilities(samples, rays))
+
+
+def test_ndt_miss_cylindrical_and_spherical():
+    # OHM Ndt.MissCylindrical / MissSpherical (map origin -1 there; here everything is shifted by +1 instead),
+    # tolerances of spec §7.1. Measured here: cylinder 0.00403, 0.00403, 0.4341, 0.4989, 0.3079, 0.4334, 0.4969;
+    # sphere 0.00403, 0.00403, 0.4750, 0.49994.
+    r = 0.3
+    g = _OhmRng()
+    cyl = []
+    for _ in range(10000):
+        x, y, z = g.uniform(-0.99, 0.99), g.uniform(-0.99, 0.99), g.uniform(-0.99, 0.99)
+        lxy = np.sqrt(x * x + y * y)
+        if lxy > 1e-6:
+            rad = g.uniform(r - 0.05, r + 0.05)
+            x, y = rad * x / lxy, rad * y / lxy
+        cyl.append((x, y, z))
+    g = _OhmRng()
+    sph = []
+    for _ in range(10000):
+        v = np.zeros(3)
+        while v @ v < 1e-6:
+            v = np.array([g.uniform(-0.99, 0.99) for _ in range(3)])
+        sph.append(v / np.linalg.norm(v) * g.uniform(r - 0.05, r + 0.05))
+
+    def sh(*v):
+        return tuple(np.array(v, float) + 1.0)
+    down = [(sh(0, 0, 5), sh(0, 0, -5), 0.004, 0.001), (sh(0, 0, -5), sh(0, 0, 5), 0.004, 0.001)]
+    cyl_rays = down + [(sh(r, r, 5), sh(r, r, -5), 0.425, 0.01),
+                       (sh(1.5 * r, 1.5 * r, -5), sh(2 * r, 2 * r, 5), 0.499, 0.001),
+                       (sh(2, -r, 0), sh(-2, -r, 0), 0.312, 0.005), (sh(2, -r, 0.85), sh(-2, -r, 0.85), 0.436, 0.003),
+                       (sh(2, 2 * r, 0.85), sh(-2, 2 * r, 0.85), 0.497, 0.001)]
+    _check(cyl_rays, _ndt_miss_probabilities(np.array(cyl) + 1.0, cyl_rays))
+    sph_rays = down + [(sh(r, r, 5), sh(r, r, -5), 0.469, 0.006),
+                       (sh(1.5 * r, 1.5 * r, -5), sh(2 * r, 2 * r, 5), 0.5, 0.001)]
+    _check(sph_rays, _ndt_miss_probabilities(np.array(sph) + 1.0, sph_rays))
 
 
 def test_miss_increment_unobserved_and_clamp():

@@ -9,7 +9,7 @@ from hypothesis.extra import numpy as hnp
 
 from ftjax.mapping.keys import point_to_key_np
 from ftjax.mapping.params import MapParams
-from ftjax.mapping.walk import walk_rays, walk_steps_needed_np
+from ftjax.mapping.walk import walk_rays, walk_rays_merge, walk_rays_scan, walk_steps_needed_np
 
 P = MapParams()
 RES = P.resolution
@@ -172,3 +172,171 @@ def test_walk_exclusions(start, delta, exs, exe):
         if full.n_visits[i] == 1 and exs[i]:
             continue  # OHM steps away from K0 == K1 before the loop; covered by the ohm_ref comparison
         assert np.array_equal(w.keys[i, :w.n_visits[i]], full.keys[i, lo:max(hi, lo)])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Merge walk (the public walk_rays) against the sequential scan walk, bit for bit
+# ---------------------------------------------------------------------------------------------------------
+N_EQ, M_EQ = 256, 64
+_FIELDS = ("keys", "enter", "exit", "valid", "n_visits", "overflow")
+
+
+def _assert_walks_identical(a, b, what=""):
+    for f in _FIELDS:
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        if x.dtype == np.float64:
+            x, y = x.view(np.uint64), y.view(np.uint64)  # bit patterns: -0.0, inf and every last bit count
+        bad = np.argwhere(x != y)
+        assert bad.size == 0, f"{what} {f} differs at {bad[:3].tolist()}"
+
+
+def _pad(x, n):
+    x = np.asarray(x)
+    if len(x) >= n:
+        return x[:n]
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)])
+
+
+def _compare_all(s, e, exs=None, exe=None, rv=None, M=M_EQ, expect_fast=True, what=""):
+    """walk_rays (merge), the merge placement with its bracket check, and the scan fallback vs walk_rays_scan."""
+    n = N_EQ
+    s, e = _pad(s, n), _pad(e, n)
+    exs = np.zeros(n, bool) if exs is None else _pad(exs, n)
+    exe = np.zeros(n, bool) if exe is None else _pad(exe, n)
+    rv = np.ones(n, bool) if rv is None else _pad(rv, n)
+    ks, _ = point_to_key_np(s, P)
+    ke, _ = point_to_key_np(e, P)
+    ref = walk_rays_scan(s, e, ks, ke, RES, M, exs, exe, rv)
+    _assert_walks_identical(ref, walk_rays(s, e, ks, ke, RES, M, exs, exe, rv), what + " walk_rays")
+    merged, ok = walk_rays_merge(s, e, ks, ke, RES, M, exs, exe, rv, check=True, mode="merge")
+    if expect_fast:
+        assert bool(ok), what + ": the merge placement's envelope or correction bracket failed"
+    if bool(ok):
+        _assert_walks_identical(ref, merged, what + " merge")
+    fallback, _ = walk_rays_merge(s, e, ks, ke, RES, M, exs, exe, rv, mode="scan")
+    _assert_walks_identical(ref, fallback, what + " fallback")
+    return jax.tree.map(np.asarray, ref)
+
+
+def _flags(rng, n):
+    return rng.uniform(size=n) < 0.4, rng.uniform(size=n) < 0.5, rng.uniform(size=n) < 0.95
+
+
+def test_merge_equals_scan_random_rays_near_and_far():
+    rng = np.random.default_rng(11)
+    for offset in (0.0, 1000.0, -1000.0, np.array([-1000.0, 1000.0, -3.0])):
+        s, e = _random_rays(rng, N_EQ)
+        e = s + (e - s) * 1.4  # up to ~60 visits
+        s, e = s + offset, e + offset
+        w = _compare_all(s, e, *_flags(rng, N_EQ), what=f"offset {offset}")
+        assert w.n_visits.max() > 10 and not w.overflow.any()
+
+
+def _tie_rays():
+    """Adversarial rays: exact ties between axes (45 degree diagonals from voxel centres, corners and faces),
+    axis-aligned rays (dt = inf on two axes, |delta| = 0), near-axis rays (huge dt), rays along faces, far
+    from the origin and negative."""
+    rays = []
+    for base in (0.0, 1000.0, -1000.0, -0.35):
+        for anchor in (0.05, 0.0, 0.1, 0.0500000000001):  # centre, corner/face, face, just off centre
+            c = np.full(3, base + anchor)
+            for d in ((1, 1, 0), (1, 1, 1), (-1, -1, -1), (1, -1, 1), (0, 1, 1), (1, 0, -1), (1, 0, 0), (0, 0, -1),
+                      (1, 1e-12, 0), (1e-9, 1, 1), (1, 1, 1 + 1e-15), (3, 3, 1), (2, 1, 0)):
+                for length in (0.73, 2.0, 0.1):
+                    d = np.asarray(d, float)
+                    rays.append((c, c + d / np.abs(d).max() * length))
+    rays = np.array(rays)
+    return rays[:, 0], rays[:, 1]
+
+
+def test_merge_equals_scan_adversarial_ties():
+    s, e = _tie_rays()
+    rng = np.random.default_rng(3)
+    for lo in range(0, len(s), N_EQ):
+        sl = slice(lo, lo + N_EQ)
+        n = len(s[sl])
+        for exs, exe in ((False, False), (True, True), (True, False)):
+            _compare_all(s[sl], e[sl], exs=np.full(n, exs), exe=np.full(n, exe), what=f"ties {lo} {exs} {exe}")
+    ks, _ = point_to_key_np(s, P)
+    ke, _ = point_to_key_np(e, P)
+    assert (walk_steps_needed_np(ks, ke) > 20).any() and rng is not None
+
+
+def test_merge_zero_and_subepsilon_lengths_are_all_ties():
+    rng = np.random.default_rng(5)
+    s = rng.uniform(-3, 3, (N_EQ, 3))
+    s[: N_EQ // 2] = np.round(s[: N_EQ // 2] / RES) * RES   # on faces/corners: tiny rays cross several faces
+    e = s + rng.normal(size=(N_EQ, 3)) * 3e-4                # |d|^2 < 1e-6: no length, every range 0
+    e[::4] = s[::4]
+    ks, _ = point_to_key_np(s, P)
+    ke, _ = point_to_key_np(e, P)
+    assert (walk_steps_needed_np(ks, ke) > 1).sum() > 20      # face crossings that are all exact ties
+    _compare_all(s, e, *_flags(rng, N_EQ), what="no length")
+
+
+def test_merge_overflow_takes_the_fallback_and_keeps_the_prefix():
+    rng = np.random.default_rng(8)
+    s = rng.uniform(-3, 3, (N_EQ, 3))
+    e = s + rng.normal(size=(N_EQ, 3)) * 0.8
+    exs, exe, rv = _flags(rng, N_EQ)
+    w = _compare_all(s, e, M=8, exs=exs, exe=exe, rv=rv, expect_fast=False, what="overflow")
+    assert w.overflow.any() and not w.overflow.all()
+
+
+_far = st.floats(-1100.0, 1100.0, allow_nan=False, width=64)
+
+
+@settings(max_examples=10, deadline=None)
+@given(start=hnp.arrays(np.float64, (N_EQ, 3), elements=_far),
+       delta=hnp.arrays(np.float64, (N_EQ, 3), elements=st.floats(-1.8, 1.8, allow_nan=False)),
+       snap=hnp.arrays(np.int8, (N_EQ,), elements=st.integers(0, 3)),
+       exs=hnp.arrays(np.bool_, (N_EQ,)), exe=hnp.arrays(np.bool_, (N_EQ,)))
+def test_merge_equals_scan_property(start, delta, snap, exs, exe):
+    # snap 1: start on a voxel face grid, 2: start at a centre with a 45-degree diagonal, 3: integer-ish delta
+    start = np.where((snap == 1)[:, None], np.round(start / RES) * RES, start)
+    centre = (np.floor(start / RES) + 0.5) * RES
+    diag = np.sign(delta) * np.abs(delta).max(axis=1, keepdims=True)
+    start = np.where((snap == 2)[:, None], centre, start)
+    delta = np.where((snap == 2)[:, None], diag, delta)
+    delta = np.where((snap == 3)[:, None], np.round(delta, 1), delta)
+    _compare_all(start, start + delta, exs=exs, exe=exe, what="property")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Ray filters (spec §5.1)
+# ---------------------------------------------------------------------------------------------------------
+from ftjax.mapping.filters import filter_rays  # noqa: E402
+
+_filter = jax.jit(filter_rays, static_argnames="params")
+
+
+def test_filter_rejects_non_finite_and_clips_length():
+    p = MapParams(ray_length_max=5.0)
+    o = np.array([[0.0, 0, 0], [np.nan, 0, 0], [0, 0, 0], [1, 2, 3], [0, 0, 0]])
+    s = np.array([[1.0, 1, 1], [1, 1, 1], [np.inf, 0, 0], [8, -2, 7], [0, 0, 5.0]])
+    f = jax.tree.map(np.asarray, _filter(o, s, params=p))
+    assert f.valid.tolist() == [True, False, False, True, True]
+    assert f.clipped_end.tolist() == [False, False, False, True, False]   # exactly 5 m is not clipped
+    r = s[3] - o[3]
+    L = np.sqrt((r[0] * r[0] + r[1] * r[1]) + r[2] * r[2])
+    assert np.array_equal(f.end[3], o[3] + r / L * 5.0)                   # OHM's operation order, bit for bit
+    assert np.array_equal(f.end[0], s[0]) and np.array_equal(f.start[3], o[3])
+    assert np.isfinite(f.start).all() and np.isfinite(f.end).all()      # invalid rays get harmless endpoints
+
+
+def test_filter_clip_box():
+    p = MapParams(resolution=0.2, clip_box=(-1.0, -1.0, -1.0, 2.0, 2.0, 2.0))
+    o = np.array([[-2.0, 0, 0], [0, 0, 3], [0.5, 0.5, 0.5], [-3, -3, -3], [0.5, 0.5, 0.5], [5, 5, 5], [-2, 0.3, 0.1]])
+    s = np.array([[3.0, 0, 0], [0, 0, -2], [1.0, 1.5, 0.2], [-3, -3, 5], [4, 0.5, 0.5], [6, 6, 6], [0.0, 0.3, 0.1]])
+    f = jax.tree.map(np.asarray, _filter(o, s, params=p))
+    assert f.valid.tolist() == [True, True, True, False, True, False, True]
+    assert f.clipped_start.tolist() == [True, True, False, False, False, False, True]
+    assert f.clipped_end.tolist() == [True, True, False, False, True, False, False]
+    np.testing.assert_allclose(f.start[0], [-1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(f.end[0], [2, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(f.start[1], [0, 0, 2], atol=1e-12)
+    np.testing.assert_allclose(f.end[1], [0, 0, -1], atol=1e-12)
+    assert np.array_equal(f.start[2], o[2]) and np.array_equal(f.end[2], s[2])   # inside: untouched
+    np.testing.assert_allclose(f.end[4], [2, 0.5, 0.5], atol=1e-12)
+    np.testing.assert_allclose(f.start[6], [-1, 0.3, 0.1], atol=1e-12)
+    assert np.array_equal(f.end[6], s[6])

@@ -1,0 +1,182 @@
+"""The `batched` ordering against `exact`, and the grow-and-redo paths (results identical to ample capacity).
+
+batched == exact must hold bit for bit where the orderings cannot differ: batches of one ray, rays that share
+no voxel, and occupancy-only maps where no voxel is both passed and hit inside one batch. Elsewhere the
+difference is reported by scripts/compare_orderings.py; here it is bounded structurally.
+"""
+import numpy as np
+import pytest
+
+from ftjax.mapping import LAYER_SPEC, MapParams, RayBatch, integrate, new_map, voxel_table
+from ftjax.mapping import api
+from ftjax.mapping.keys import point_to_key_np
+
+P_NDT = MapParams()
+P_OCC = MapParams(ndt=False, ndt_tm=False)
+
+
+def scene_rays(n, seed=0, spread=1.5, length=(0.4, 1.5)):
+    """Rays from a few sensor positions to a ground patch and a small 'bush': shared voxels, repeated hits."""
+    rng = np.random.default_rng(seed)
+    origins = np.array([[0.03, 0.02, 0.61], [0.43, -0.27, 0.55], [-0.31, 0.36, 0.7]])[rng.integers(0, 3, n)]
+    kind = rng.random(n)
+    tgt = np.where(kind[:, None] < 0.5,
+                   np.stack([rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n),
+                             rng.normal(0.0, 0.01, n)], 1),
+                   np.array([0.8, 0.2, 0.3]) + rng.normal(0, 0.08, (n, 3)))
+    d = tgt - origins
+    L = np.linalg.norm(d, axis=1)
+    Lc = np.clip(L, *length)
+    samples = origins + d / L[:, None] * Lc[:, None]
+    ret = (rng.random(n) < 0.1).astype(np.uint8)
+    return RayBatch(origins, samples, rng.uniform(0, 50, n).astype(np.float32), ret)
+
+
+def tables_equal(a, b, skip=()):
+    assert np.array_equal(a["key"], b["key"])
+    for name in LAYER_SPEC:
+        if name in skip:
+            continue
+        x, y = a[name], b[name]
+        same = (x == y) | (np.isnan(x) & np.isnan(y)) if x.dtype.kind == "f" else x == y
+        assert same.all(), f"layer {name}: {np.count_nonzero(~same)} voxels differ"
+
+
+def test_batched_equals_exact_for_batches_of_one_ray():
+    rays = scene_rays(20, seed=3)
+    a = voxel_table(integrate(new_map(P_NDT), rays, "exact", batch_size=64))
+    b = voxel_table(integrate(new_map(P_NDT), rays, "batched", batch_size=1))
+    # every ray walks at least one voxel (length >= 0.4 m, no exclude-origin), so OHM's stale traversal
+    # quirk never applies and all layers must agree bit for bit
+    tables_equal(a, b)
+
+
+def test_batched_equals_exact_for_disjoint_rays():
+    # parallel rays on distinct voxel lines (0.3 m apart), several per line ending in the same voxel: no voxel
+    # is both passed and hit, and lines share nothing
+    rng = np.random.default_rng(5)
+    gy, gz = np.meshgrid(np.arange(6) * 0.3 + 0.05, np.arange(4) * 0.3 + 0.05)
+    lines = np.stack([gy.ravel(), gz.ravel()], 1)
+    rep = np.repeat(lines, 3, axis=0)
+    o = np.stack([np.full(len(rep), 0.05), rep[:, 0], rep[:, 1]], 1)
+    s = np.stack([np.full(len(rep), 2.03) + rng.uniform(0, 0.05, len(rep)), rep[:, 0] + rng.uniform(-0.04, 0.04, len(rep)),
+                  rep[:, 1] + rng.uniform(-0.04, 0.04, len(rep))], 1)
+    rays = RayBatch(o, s, rng.uniform(0, 50, len(o)).astype(np.float32), np.zeros(len(o), np.uint8))
+    a = voxel_table(integrate(new_map(P_NDT), rays, "exact"))
+    perm = rng.permutation(len(o))[: len(o) // 3]   # one ray per line -> no voxel shared at all
+    one = np.zeros(len(o), bool)
+    one[::3] = True
+    r1 = rays.slice(0, len(o))
+    r1 = RayBatch(r1.origins[one], r1.samples[one], r1.intensity[one], r1.return_number[one])
+    tables_equal(voxel_table(integrate(new_map(P_NDT), r1, "exact")),
+                 voxel_table(integrate(new_map(P_NDT), r1, "batched")))
+    # three samples per sample voxel: every layer but the sub-voxel mean / covariance / intensity statistics
+    # (unquantised inside a batch group, as OHM's GPU kernel) agrees exactly
+    b = voxel_table(integrate(new_map(P_NDT), rays, "batched"))
+    tables_equal(a, b, skip=("mean_coord", "cov", "imean", "icov"))
+    assert np.abs(a["mean_pos"] - b["mean_pos"]).max() <= 0.1 / 1023 * 1.01
+    assert np.abs(a["cov"] - b["cov"]).max() < 1e-4
+    assert np.allclose(a["imean"], b["imean"], rtol=1e-5) and np.allclose(a["icov"], b["icov"], rtol=1e-4)
+    del perm
+
+
+def test_batched_equals_exact_occupancy_only_misses_and_hits_apart():
+    # occupancy-only map; rays from the sensor to a wall: free voxels only missed, wall voxels only hit
+    rng = np.random.default_rng(7)
+    n = 200
+    yz = rng.integers(0, 8, (n, 2)) * 0.1 + 0.05
+    o = np.stack([np.full(n, 0.05), yz[:, 0], yz[:, 1]], 1)
+    s = np.stack([np.full(n, 1.55), yz[:, 0], yz[:, 1]], 1) + rng.uniform(-0.03, 0.03, (n, 3))
+    rays = RayBatch(o, s, np.zeros(n, np.float32), np.zeros(n, np.uint8))
+    a = voxel_table(integrate(new_map(P_OCC), rays, "exact"))
+    b = voxel_table(integrate(new_map(P_OCC), rays, "batched"))
+    tables_equal(a, b, skip=("mean_coord",))
+    assert np.abs(a["mean_pos"] - b["mean_pos"]).max() <= 0.1 / 1023 * 1.01
+    assert np.isclose(a["occ"].max(), 3.511) and a["occ"].min() < -0.5   # both orderings clamp hits at vmax
+
+
+@pytest.mark.heavy
+def test_batched_structure_on_a_shared_scene():
+    rays = scene_rays(1500, seed=11)
+    a = voxel_table(integrate(new_map(P_NDT), rays, "exact"))
+    b = voxel_table(integrate(new_map(P_NDT), rays, "batched", batch_size=512))
+    # order-free quantities agree exactly; order-dependent ones stay within their ranges and invariants
+    assert np.array_equal(a["key"], b["key"])
+    for name in ("count", "sec_count"):
+        assert np.array_equal(a[name], b[name])
+    for t in (a, b):
+        assert np.all(t["hit"] <= t["count"])
+        occ = t["occ"][np.isfinite(t["occ"])]
+        assert occ.min() >= -2.0 and occ.max() <= np.float32(3.511)
+    same_occ = np.mean(a["occ"] == b["occ"])
+    assert same_occ > 0.5, same_occ
+
+
+def _same_maps(m1, m2):
+    tables_equal(voxel_table(m1), voxel_table(m2))
+
+
+def test_block_capacity_growth_gives_identical_maps():
+    rays = scene_rays(200, seed=2, spread=2.5)
+    ample = integrate(new_map(P_OCC, block_capacity=64), rays, "batched")
+    small = integrate(new_map(P_OCC, block_capacity=1), rays, "batched")
+    assert small.stats.block_growths >= 1
+    assert small.num_blocks == ample.num_blocks
+    _same_maps(ample, small)
+
+
+def test_walk_overflow_is_redone(monkeypatch):
+    rays = scene_rays(20, seed=4)
+    ref = integrate(new_map(P_NDT), rays, "batched")
+    orig = api._Driver.plan_batch
+
+    def short_plan(self, ch, b0, b1):       # pretend every ray fits in half its step bucket
+        return [op[:2] + (max(api.MIN_STEPS, op[2] // 2),) + op[3:] if op[0] == "miss" else op
+                for op in orig(self, ch, b0, b1)]
+
+    monkeypatch.setattr(api._Driver, "plan_batch", short_plan)
+    got = integrate(new_map(P_NDT), rays, "batched")
+    assert got.stats.redos > 0
+    _same_maps(ref, got)
+
+
+@pytest.mark.heavy
+def test_ndt_visit_overflow_is_redone(monkeypatch):
+    rays = scene_rays(800, seed=6)
+    ref = integrate(new_map(P_NDT), rays, "batched", batch_size=400)
+    assert ref.stats.redos == 0
+    monkeypatch.setattr(api, "NDT_FRACTION", 1 << 30)   # room for only MIN_NDT_SLOTS NDT visits per op
+    monkeypatch.setattr(api, "MIN_NDT_SLOTS", 8)
+    got = integrate(new_map(P_NDT), rays, "batched", batch_size=400)
+    assert got.stats.redos > 0
+    _same_maps(ref, got)
+
+
+@pytest.mark.parametrize("ordering", ["batched", "exact"])
+def test_unpredicted_block_is_allocated_and_redone(monkeypatch, ordering):
+    # a ray through a block corner; and the block prediction sabotaged so that the update must detect the
+    # missing blocks itself, allocate them and redo
+    o = np.array([[1.2, 1.2, 0.85], [1.55, 1.0, 0.85], [1.0, 1.0, 1.0]])
+    s = np.array([[2.0, 2.0, 0.85], [1.65, 2.2, 0.85], [1.9, 1.9, 1.9]])   # (1.6, 1.6) is a block corner
+    rays = RayBatch(o, s, np.ones(3, np.float32), np.zeros(3, np.uint8))
+    ref = integrate(new_map(P_NDT), rays, ordering)
+    orig = api._chunk_blocks
+    monkeypatch.setattr(api, "_chunk_blocks", lambda ch, p, acc: orig(ch, p, acc)[:1])
+    got = integrate(new_map(P_NDT), rays, ordering)
+    assert got.stats.redos > 0
+    assert got.num_blocks == ref.num_blocks
+    _same_maps(ref, got)
+
+
+def test_far_apart_rays_unbounded_and_memory_follows_volume():
+    # rays 2 km apart, negative coordinates: one batch, few blocks, keys where the samples are
+    o = np.array([[1000.0, -1000.0, 2.0], [-1000.0, 1000.0, -3.0], [-999.5, 1000.2, -3.0]])
+    s = o + np.array([[1.0, 0.5, -0.2], [-0.7, 0.4, 0.1], [0.3, -0.6, 0.2]])
+    rays = RayBatch(o, s, np.ones(3, np.float32), np.zeros(3, np.uint8))
+    m = integrate(new_map(P_NDT), rays, "batched")
+    t = voxel_table(m)
+    want, _ = point_to_key_np(s, P_NDT)
+    hit_keys = t["key"][t["count"] > 0]
+    assert {tuple(k) for k in want} == {tuple(k) for k in hit_keys}
+    assert m.num_blocks <= 8
+    assert t["key"][:, 0].min() < -9000 and t["key"][:, 0].max() > 9000
