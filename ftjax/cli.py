@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
 
 from ftjax.errors import FtjaxError
 
@@ -30,8 +32,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _enable_compilation_cache() -> None:
+    """Keep XLA compilations across `ftjax` runs (seconds each on a laptop CPU). FTJAX_CACHE_DIR moves the cache;
+    FTJAX_CACHE_DIR=off disables it. Only the CLI does this: importing ftjax never changes global JAX settings
+    beyond float64 support."""
+    where = os.environ.get("FTJAX_CACHE_DIR", str(Path.home() / ".cache" / "ftjax" / "jax"))
+    if where.lower() in ("", "0", "off", "none"):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _enable_compilation_cache()
     try:
         return int(args.func(args) or 0)
     except FtjaxError as e:

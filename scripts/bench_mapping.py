@@ -3,7 +3,7 @@
 Forest-like rays: a sensor moving along a path at 0.7 m height, rays to the ground plane, to tree trunks
 (vertical cylinders) and to random vegetation points, with log-normal lengths of mean ~7.5 m at 0.1 m voxels.
 For each configuration (occupancy-only = ndt False, full NDT-TM) and ordering, the map is integrated once to
-compile (warm-up on the first quarter of the rays) and then timed on all rays with a fresh map.
+compile (warm-up on the same rays) and then timed on a fresh map (pre-sized: --block-capacity).
 
     python scripts/bench_mapping.py --rays 300000 --orderings batched,exact --exact-rays 20000
 """
@@ -68,7 +68,7 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: int):
+def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: int, block_capacity: int):
     import jax
 
     import ftjax  # noqa: F401
@@ -76,27 +76,26 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
 
     rays_all = forest_rays(n_rays, seed)
     lengths = np.linalg.norm(rays_all.samples - rays_all.origins, axis=1)
-    out = {"rays": n_rays, "mean_length_m": float(lengths.mean()), "resolution": 0.1, "device": str(jax.devices()[0]),
+    out = {"block_capacity": block_capacity, "rays": n_rays, "mean_length_m": float(lengths.mean()), "resolution": 0.1, "device": str(jax.devices()[0]),
            "load_average": os.getloadavg(), "results": []}
     for ndt in (False, True):
         params = MapParams(ndt=ndt, ndt_tm=ndt)
         for ordering in orderings:
             n = n_rays if ordering == "batched" else min(n_rays, exact_rays)
             rays = rays_all.slice(0, n)
-            # warm-up on the first quarter (compiles most shapes; a later capacity growth compiles in the timed run,
-            # which is reported as compiles_timed_run)
+            # warm-up on the same rays (compiles every shape bucket they need), then the timed run
             t0 = time.perf_counter()
-            m = integrate(new_map(params), rays.slice(0, max(1, n // 4)), ordering=ordering, batch_size=batch_size)
+            m = integrate(new_map(params, block_capacity), rays, ordering=ordering, batch_size=batch_size)
             jax.block_until_ready(m.layers.occ)
             t_first = time.perf_counter() - t0
             compiles = m.stats.compiles
             del m
             t0 = time.perf_counter()
-            m = integrate(new_map(params), rays, ordering=ordering, batch_size=batch_size)
+            m = integrate(new_map(params, block_capacity), rays, ordering=ordering, batch_size=batch_size)
             jax.block_until_ready(m.layers.occ)
             t = time.perf_counter() - t0
             rec = {"config": "ndt_tm" if ndt else "occupancy", "ordering": ordering, "rays": n,
-                   "seconds": t, "rays_per_s": n / t, "warmup_seconds_quarter_rays_incl_compile": t_first,
+                   "seconds": t, "rays_per_s": n / t, "warmup_seconds_incl_compile": t_first,
                    "compiles_warmup": compiles, "compiles_timed_run": m.stats.compiles,
                    "blocks": m.num_blocks, "block_growths": m.stats.block_growths, "redos": m.stats.redos,
                    "peak_rss_mib": _rss_mib()}
@@ -118,8 +117,10 @@ def main():
     ap.add_argument("--exact-rays", type=int, default=20_000, help="rays for the (slow) exact ordering")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--block-capacity", type=int, default=16384,
+                    help="initial block slots (pre-sized so that the timed run does not recompile for growth)")
     a = ap.parse_args()
-    res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed)
+    res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed, a.block_capacity)
     print(json.dumps(res, indent=1))
 
 

@@ -106,15 +106,15 @@ def forest(n_rays, repeats, chunk=16384, seed=0):
     groups = []
     for M in np.unique(bucket):
         idx = np.nonzero(bucket == M)[0]
-        for lo in range(0, len(idx), chunk):
-            sel = idx[lo:lo + chunk]
-            sel = np.concatenate([sel, np.repeat(sel[-1:], chunk - len(sel))])  # one shape per bucket
+        size = min(chunk, 1 << int(np.ceil(np.log2(len(idx)))))  # power-of-two batch: few shapes, little padding
+        for lo in range(0, len(idx), size):
+            sel = idx[lo:lo + size]
+            sel = np.concatenate([sel, np.repeat(sel[-1:], size - len(sel))])
             groups.append((int(M), [jax.device_put(x) for x in (start[sel], end[sel], ks[sel], ke[sel])]))
-    exs = jax.device_put(np.zeros(chunk, bool))
-    exe = jax.device_put(np.zeros(chunk, bool))
+    flags = {len(g[1][0]): jax.device_put(np.zeros(len(g[1][0]), bool)) for g in groups}
 
     def run_all(fn):
-        return [fn(s, e, a, b, p.resolution, M, exs, exe) for M, (s, e, a, b) in groups]
+        return [fn(s, e, a, b, p.resolution, M, flags[len(s)], flags[len(s)]) for M, (s, e, a, b) in groups]
 
     fns = {"scan": lambda: run_all(walk_rays_scan), "merge": lambda: run_all(walk_rays)}
     first, med, times, outs = _time_pair(fns, repeats)
@@ -122,7 +122,7 @@ def forest(n_rays, repeats, chunk=16384, seed=0):
     return {"rays": n_walked, "mean_length_m": float(np.linalg.norm(end - start, axis=1).mean()),
             "mean_visits": float(need.mean()),
             "buckets": {str(M): int((bucket == M).sum()) for M in np.unique(bucket)},
-            "padded_rays_walked": len(groups) * chunk,
+            "padded_rays_walked": int(sum(len(g[1][0]) for g in groups)),
             "rays_per_s": {k: n_walked / v for k, v in med.items()},
             "speedup": med["scan"] / med["merge"],
             "compile_s": {k: first[k] - med[k] for k in fns},

@@ -5,8 +5,8 @@
 
 The bag holds /velodyne_points (PointCloud2, dual returns), /odom, /tf and /collision_state (Int8: 1 free,
 0 collision); see `ftjax.sim.recording`. The default 20 s drive casts 200 scans of 28,800 beams (about 3.6 M
-points, an 89 MB ROS1 bag). Measured on the project's shared 2-core CPU: about 40 s wall (37 s CPU, of which
-about 6 s is the one-off jit compilation); `scripts/bench_sim.py` measures it on yours.
+points, an 88 MB ROS1 bag). Measured on the project's 2-core CPU while shared (load average ~5): 43 s wall,
+32 s CPU, of which ~5.5 s is the one-off jit compilation; `scripts/bench_sim.py` measures it on yours.
 """
 from __future__ import annotations
 

@@ -180,7 +180,8 @@ class _Driver:
         if len(missing):
             need = self.index.n_blocks + len(missing)
             if need > self.index.capacity:
-                cap = next_pow2(need, 2 * self.index.capacity)
+                # grow 4x at a time: every new capacity recompiles the update ops
+                cap = next_pow2(need, 4 * self.index.capacity)
                 mm = grow_capacity(self.current_map(), cap)
                 self.layers, self.index = mm.layers, mm.index
                 self.acc["block_growths"] = self.acc.get("block_growths", 0) + 1

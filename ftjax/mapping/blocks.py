@@ -148,8 +148,8 @@ class LookupGrid:
         return (self.axis_table, self.axis_off, self.axis_min, self.axis_len, self.grid, self.gdims)
 
 
-def build_lookup_grid(block_coords: np.ndarray, slots: np.ndarray, table_min: int = 4096,
-                      grid_min: int = 4096) -> LookupGrid:
+def build_lookup_grid(block_coords: np.ndarray, slots: np.ndarray, table_min: int = 1 << 13,
+                      grid_min: int = 1 << 16) -> LookupGrid:
     """block_coords: [K, 3] (unique blocks a batch may touch), slots: [K] int32 (-1 allowed)."""
     block_coords = np.asarray(block_coords, np.int64).reshape(-1, 3)
     k = len(block_coords)

@@ -1,10 +1,18 @@
 """OHM's line walk (`LineWalkCompute.h::walkLineVoxels`, `spec/mapping.md` §5.2), vectorised over rays.
 
-A `lax.scan` over the visit slot index, each step advancing every ray's DDA by one voxel, in float64 on world
-coordinates exactly like OHM's CPU walk: crossing times `t0_a + dt_a*|steps_a|` (no accumulation), ties going
-to the higher axis, and key-driven termination (the walk always ends in K1 after |Δ|₁ steps). Products are
-rounded before they are added and divisions are true divisions (`params.no_fma` / `fdiv`), so XLA's
-contraction and reciprocal rewrites cannot change a bit.
+Two implementations with bit-identical output, both in float64 on world coordinates exactly like OHM's CPU
+walk: crossing times `t0_a + dt_a*|steps_a|` (no accumulation), ties going to the higher axis, and
+key-driven termination (the walk always ends in K1 after |Δ|₁ steps). Products are rounded before they are
+added and divisions are true divisions (`params.no_fma` / `fdiv`), so XLA's contraction and reciprocal
+rewrites cannot change a bit.
+
+* `walk_rays` (public): the merge walk. Each step event (axis a, k-th crossing on a) is placed independently
+  at its rank in the merge of the three per-axis crossing sequences (derivation and error bound above
+  `_event_time`), then keys and ranges of all visits follow element-wise. No loop over the visit slots;
+  ~2.1-2.4x faster than the scan on CPU (scripts/bench_walk.py). Batches it cannot place exactly (an
+  overflowing ray, a ray outside the proven envelope) take a sequential walk inside a `lax.cond`.
+* `walk_rays_scan`: a `lax.scan` over the visit slot index, each step advancing every ray's DDA by one voxel
+  (the original implementation; the reference for the tests and the benchmark).
 """
 from __future__ import annotations
 
@@ -19,6 +27,7 @@ from jax import lax
 from ftjax.mapping.params import fdiv, no_fma
 
 _INF = np.inf
+_CHUNK = 4096  # rays per step of the merge placement's loop (see merge_table)
 
 
 @jax.tree_util.register_dataclass
@@ -275,7 +284,7 @@ def _walk_merge(start, end, k0, k1, resolution, max_steps, exclude_start, exclud
         # The events are placed chunk by chunk in a loop on purpose: XLA CPU would otherwise fuse the count
         # arithmetic into the scatter's flattened index space (scalar code, a div/mod per element, recomputed
         # for each scatter operand: 5x slower than everything else). A loop body's outputs are materialised.
-        n_chunks = max(2, -(-n // 4096))
+        n_chunks = max(2, -(-n // _CHUNK))
         C = -(-n // n_chunks)
         pad = n_chunks * C - n
 

@@ -251,7 +251,6 @@ def _tie_rays():
 
 def test_merge_equals_scan_adversarial_ties():
     s, e = _tie_rays()
-    rng = np.random.default_rng(3)
     for lo in range(0, len(s), N_EQ):
         sl = slice(lo, lo + N_EQ)
         n = len(s[sl])
@@ -259,7 +258,7 @@ def test_merge_equals_scan_adversarial_ties():
             _compare_all(s[sl], e[sl], exs=np.full(n, exs), exe=np.full(n, exe), what=f"ties {lo} {exs} {exe}")
     ks, _ = point_to_key_np(s, P)
     ke, _ = point_to_key_np(e, P)
-    assert (walk_steps_needed_np(ks, ke) > 20).any() and rng is not None
+    assert (walk_steps_needed_np(ks, ke) > 20).any()                # the long diagonals tie on every step
 
 
 def test_merge_zero_and_subepsilon_lengths_are_all_ties():
