@@ -180,8 +180,9 @@ class _Driver:
         if len(missing):
             need = self.index.n_blocks + len(missing)
             if need > self.index.capacity:
-                # grow 4x at a time: every new capacity recompiles the update ops
-                cap = next_pow2(need, 4 * self.index.capacity)
+                # grow 2x at a time: each new capacity recompiles the update ops, but 4x wasted up to 3/4 of
+                # a large map's memory (a 10 s simulated drive ran out of 24 GiB at the end)
+                cap = next_pow2(need, 2 * self.index.capacity)
                 mm = grow_capacity(self.current_map(), cap)
                 self.layers, self.index = mm.layers, mm.index
                 self.acc["block_growths"] = self.acc.get("block_growths", 0) + 1

@@ -95,7 +95,7 @@ class MapParams:
 
     resolution: float = 0.1
     region_dim: int = 32
-    block_dim: int = 16
+    block_dim: int = 8
     hit_prob: float = 0.9
     miss_prob: float = 0.45
     clamp_min: float = -2.0

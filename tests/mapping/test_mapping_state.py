@@ -79,7 +79,7 @@ def test_lookup_rows_matches_host_arithmetic():
 
 
 def test_new_map_grow_keeps_content():
-    p = MapParams()
+    p = MapParams(block_dim=16)  # the layout arithmetic below is written for 16³ blocks
     m = new_map(p, block_capacity=2)
     assert m.num_blocks == 0 and m.block_capacity == 2
     assert map_nbytes(m) == 2 * 16 ** 3 * 68
