@@ -165,6 +165,9 @@ def _csv_columns(t: dict) -> list:
             t["hit"], t["miss"], t["sec_m2"], t["sec_range_q"], t["sec_count"]]
 
 
+CSV_CHUNK_ROWS = 1 << 16
+
+
 def write_voxels_csv(m: VoxelMap, path, min_count: int = 0) -> int:
     """Write the voxel table in the column layout and number format of the OHM golden CSV
     (`golden_A_defaults.csv`: integers as integers, floats with %.9g, 'inf' for unobserved). Returns rows."""
@@ -175,9 +178,10 @@ def write_voxels_csv(m: VoxelMap, path, min_count: int = 0) -> int:
     try:
         with open(tmp, "w") as f:
             f.write(",".join(CSV_COLUMNS) + "\n")
-            if len(t["key"]):
-                text = [c.astype(np.int64).astype(str) if np.issubdtype(c.dtype, np.integer)
-                        else np.char.mod("%.9g", c.astype(np.float64)) for c in cols]
+            # formatted in row chunks: numpy string arrays of a multi-million-voxel map at once need tens of GiB
+            for r0 in range(0, len(t["key"]), CSV_CHUNK_ROWS):
+                text = [c[r0:r0 + CSV_CHUNK_ROWS].astype(np.int64).astype(str) if np.issubdtype(c.dtype, np.integer)
+                        else np.char.mod("%.9g", c[r0:r0 + CSV_CHUNK_ROWS].astype(np.float64)) for c in cols]
                 lines = text[0]
                 for c in text[1:]:
                     lines = np.char.add(np.char.add(lines, ","), c)
