@@ -1,6 +1,7 @@
 """Shared pytest fixtures: where the reference material lives, and skips when it is absent."""
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -22,3 +23,13 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture(scope="session")
 def shared():
     return shared_path
+
+
+@pytest.fixture(scope="session")
+def ohm_ref():
+    """The sequential NumPy reading of OHM (../shared/reference/ohm_ref.py), the mapping test oracle."""
+    path = shared_path("reference", "ohm_ref.py")
+    spec = importlib.util.spec_from_file_location("ohm_ref", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ftjax.errors import InputError
+from ftjax.io.rotations import quat_to_matrix
 
 #: voxel keys are packed into one int64 as three 21-bit fields, so |key| < 2**20 (±105 km at 0.1 m)
 _KEY_BITS = 21
@@ -188,16 +189,6 @@ def _bucket(n: int) -> int:
     return max(_MIN_EVENT_BUCKET, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
-def _quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    r = np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=-1)
-    return r.reshape(q.shape[:-1] + (3, 3))
-
-
 def pack_keys(keys):
     """[..., 3] integer voxel keys -> [...] int64 codes, order-preserving in (x, y, z) lexicographic order."""
     k = keys.astype(jnp.int64) + _KEY_OFFSET if isinstance(keys, jax.Array) else keys.astype(np.int64) + _KEY_OFFSET
@@ -234,7 +225,7 @@ def _codes_for(events: RobotEvents, state: int, bbox, resolution: float) -> np.n
     e = len(sel)
     cap = _bucket(e)
     rot = np.tile(np.eye(3), (cap, 1, 1))
-    rot[:e] = _quat_xyzw_to_matrix(events.quaternions[sel])
+    rot[:e] = quat_to_matrix(events.quaternions[sel])
     trans = np.zeros((cap, 3))
     trans[:e] = events.positions[sel]
     valid = np.arange(cap) < e

@@ -3,7 +3,6 @@
 The storage here is a test-local one (sorted unique keys -> 0..V-1); the real block storage belongs to the map
 state. Shapes are padded to fixed buckets (rays to 512s, capacity to powers of two) so few jit compiles happen.
 """
-import importlib.util
 import math
 
 import jax
@@ -22,15 +21,6 @@ _filter = jax.jit(filter_rays, static_argnames="params")
 P_A = MapParams(resolution=0.1, ray_length_max=5.0, exclude_origin=True)
 P_B = MapParams(hit_prob=0.7, clamp_max=10.0)
 GOLDEN_SHAPES = dict(max_steps=128, n_pad=5632, capacity=65536)  # one walk bucket for the golden file
-
-
-@pytest.fixture(scope="module")
-def ohm_ref(shared):
-    path = shared("reference", "ohm_ref.py")
-    spec = importlib.util.spec_from_file_location("ohm_ref", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _pad_rays(o, s, it, rn, n_pad):

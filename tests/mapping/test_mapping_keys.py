@@ -1,5 +1,4 @@
 """Voxel keys (spec §1.2) against ohm_ref.voxel_key / voxel_centre and OHM's Keys.* expectations."""
-import importlib.util
 
 import jax
 import numpy as np
@@ -11,15 +10,6 @@ from ftjax.mapping.params import MapParams
 P = MapParams()
 _key_jit = jax.jit(lambda p: point_to_key(p, P))
 _centre_jit = jax.jit(lambda k: voxel_centre(k, P))
-
-
-@pytest.fixture(scope="module")
-def ohm_ref(shared):
-    path = shared("reference", "ohm_ref.py")
-    spec = importlib.util.spec_from_file_location("ohm_ref", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _boundary_points():

@@ -1,5 +1,4 @@
 """OHM per-voxel rules (spec §2.2, §3.2-§3.5, §4.1-§4.4, §7.1) and agreement with ohm_ref voxel by voxel."""
-import importlib.util
 import inspect
 import types
 from functools import partial
@@ -26,15 +25,6 @@ J = types.SimpleNamespace(**{n: _jit(getattr(rules, n)) for n in (
     "occupancy_miss", "occupancy_hit", "miss_update", "miss_increment", "cov_hit", "intensity_on_hit",
     "hit_miss_on_hit", "mean_decode", "mean_encode", "mean_update", "secondary_add", "secondary_stats",
     "cholesky_packed", "packed_from_factor")})
-
-
-@pytest.fixture(scope="module")
-def ohm_ref(shared):
-    path = shared("reference", "ohm_ref.py")
-    spec = importlib.util.spec_from_file_location("ohm_ref", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _seq(fn, v0, n):

@@ -1,5 +1,4 @@
 """Line walk (spec §5.2): OHM's invariants (hypothesis) and bit equality with ohm_ref.walk_line."""
-import importlib.util
 
 import jax
 import numpy as np
@@ -14,15 +13,6 @@ from ftjax.mapping.walk import walk_rays, walk_rays_merge, walk_rays_scan, walk_
 P = MapParams()
 RES = P.resolution
 N_PROP, M_PROP = 32, 64
-
-
-@pytest.fixture(scope="module")
-def ohm_ref(shared):
-    path = shared("reference", "ohm_ref.py")
-    spec = importlib.util.spec_from_file_location("ohm_ref", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _walk(start, end, M, exs, exe, ray_valid=None):
