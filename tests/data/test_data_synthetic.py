@@ -77,10 +77,10 @@ def test_label_simulated_drive():
     ev = drive_events(drv, cfg.lfe.min_update_interval)
     i = int(np.nonzero(ev.states == 0)[0][0])
     # the voxel keys of the collision box at that pose, and of the robot box at the first free pose
-    from ftjax.labels.lfe import _quat_xyzw_to_matrix
+    from ftjax.io.rotations import quat_to_matrix
 
     def keys_of(box, j):
-        r = _quat_xyzw_to_matrix(ev.quaternions[j])
+        r = quat_to_matrix(ev.quaternions[j])
         return np.floor((box_points(box, 0.1) @ r.T + ev.positions[j]) / 0.1).astype(np.int32)
 
     col_keys = np.unique(keys_of(cfg.lfe.collision_bbox, i), axis=0)
