@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from ftjax.commands.map_rays import add_map_options, check_output, map_params, voxel_count, write_atomically
+from ftjax.commands.map_rays import add_map_options, check_output, map_params, voxel_count
 from ftjax.errors import InputError
 
 DEFAULT_CHUNK = 1 << 16
@@ -121,11 +121,12 @@ def _run(args: argparse.Namespace) -> int:
             bar.close()
     dt_map = time.perf_counter() - t_map
 
-    write_atomically(args.out, lambda p: save_map(m, p))
+    # each writer goes through a temp file and a rename, so an error leaves no partial output
+    save_map(m, args.out)
     if args.voxels_csv:
-        write_atomically(args.voxels_csv, lambda p: write_voxels_csv(m, p))
+        write_voxels_csv(m, args.voxels_csv)
     if args.voxels_ply:
-        write_atomically(args.voxels_ply, lambda p: write_voxels_ply(m, p))
+        write_voxels_ply(m, args.voxels_ply)
 
     st = m.stats
     c = _source_counts(src, is_bag)

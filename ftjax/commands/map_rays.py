@@ -12,7 +12,6 @@ This module also holds the map options shared with `ftjax map` (`add_map_options
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -62,11 +61,6 @@ def map_params(args: argparse.Namespace, **overrides):
         raise InputError(f"option {opt.get(field, field)}: {e}") from None
 
 
-def partial_path(out: Path) -> Path:
-    """Where to write before renaming onto `out`, so an error never leaves a half-written output."""
-    return out.with_name(f".{out.stem}.partial{out.suffix}")
-
-
 def check_output(out: str | Path) -> None:
     """Fail before any work when an output cannot be written."""
     out = Path(out)
@@ -76,26 +70,11 @@ def check_output(out: str | Path) -> None:
         raise InputError(f"{out}: is a folder; give a file name")
 
 
-def write_atomically(out: str | Path, writer) -> None:
-    """writer(path) writes a file; it lands at `out` only if it completes."""
-    out = Path(out)
-    check_output(out)
-    tmp = partial_path(out)
-    try:
-        writer(tmp)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def voxel_count(m) -> int:
-    from ftjax.mapping import voxel_table
+    """Touched voxels of a map (the rows voxel_table/CSV export), counted without gathering the layers."""
+    from ftjax.mapping.export import touched_rows
 
-    t = voxel_table(m)
-    if isinstance(t, dict):
-        return len(next(iter(t.values()))) if t else 0
-    return len(t)
+    return len(touched_rows(m))
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -114,7 +93,7 @@ def _run(args: argparse.Namespace) -> int:
     m = integrate(new_map(params), got.rays, ordering=args.ordering, batch_size=args.batch_size,
                   progress=not args.no_progress)
     dt_map = time.perf_counter() - t_map
-    write_atomically(args.out, lambda p: write_voxels_csv(m, p))
+    write_voxels_csv(m, args.out)  # temp file + rename: an error leaves no partial output
     st = m.stats
     n_vox = voxel_count(m)
     print(f"map-rays: {len(got.rays) + got.rejected} rays read, {st.rays_integrated} integrated, "
