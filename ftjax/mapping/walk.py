@@ -206,6 +206,20 @@ def _event_time(t0, dt, m):
     return jnp.where(m == 0, t0, t0 + no_fma(dt * m.astype(jnp.float64)))
 
 
+def merge_envelope_ok(t0, dt, delta, sd, has_len, walks):
+    """[N] bool: the one-comparison merge placement is provably exact for this ray (see above). t0, dt: [N, 3]
+    (`_geometry`); delta: [N, 3] int32 K1 - K0; sd: [N, 3] step signs; has_len, walks: [N] bool (rays that do
+    not walk are always fine)."""
+    mov = delta != 0
+    t_last = _event_time(t0, dt, jnp.maximum(jnp.abs(delta) - 1, 0))
+    tabs = jnp.max(jnp.where(mov, jnp.maximum(jnp.abs(t0), jnp.abs(t_last)), 0.0), axis=-1)
+    env = jnp.where(mov, jnp.isfinite(t_last) & jnp.isfinite(t0) & (dt > 0) & (dt * 2.0 ** 40 > tabs[:, None]),
+                    True)
+    env = jnp.all(env | ~has_len[:, None], axis=-1)
+    same_dir = jnp.all((delta == 0) | ((delta > 0) == (sd > 0)), axis=-1)
+    return ~walks | (env & same_dir)
+
+
 def _merge_counts(tau, a, k, t0, dt, D, has_len, check: bool = False):
     """Per-axis step counts after each event. tau, a, k: [N, P] (event range, axis, index on its axis);
     t0, dt: [N, 3]; D: [N, 3] int32; has_len: [N]. Returns three [N, P] int32 counts (and, with check, a
@@ -253,17 +267,8 @@ def _walk_merge(start, end, k0, k1, resolution, max_steps, exclude_start, exclud
     x = exclude_end.astype(jnp.int32)
     n_need = jnp.where(ray_valid, jnp.where(stuck, 1, E + 1 - s) - x, 0)
 
-    # envelope of the one-comparison correction (see above), only for the rays that walk
     walks = ray_valid & ~stuck & (E > 0)
-    mov = D > 0
-    t_last = _event_time(t0, dt, jnp.maximum(D - 1, 0))
-    tabs = jnp.max(jnp.where(mov, jnp.maximum(jnp.abs(t0), jnp.abs(t_last)), 0.0), axis=-1)
-    env = jnp.where(mov, jnp.isfinite(t_last) & jnp.isfinite(t0) & (dt > 0) & (dt * 2.0 ** 40 > tabs[:, None]),
-                    True)
-    env = jnp.all(env | ~has_len[:, None], axis=-1)
-    same_dir = jnp.all((delta == 0) | ((delta > 0) == (sd > 0)), axis=-1)
-    ray_ok = ~walks | (env & same_dir)
-    fast_ok = jnp.all(ray_ok) & ~jnp.any(n_need > M)
+    fast_ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, walks)) & ~jnp.any(n_need > M)
 
     # Per ray, a table over visits 0..M+1 (W entries), each the packed step counts from K0 per axis, the axis
     # of the step that entered it, and an "is K1, walk done" bit. Keys and ranges follow from it.

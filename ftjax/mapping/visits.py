@@ -1,0 +1,186 @@
+"""The order-free visit set of rays: the voxels OHM's line walk passes, each computed on its own slot.
+
+The `batched` miss phase and the block prediction only need *which* voxels a ray visits and each visit's
+enter/exit ranges, not the walk order. `walk_visits` computes them without walking: slot j of ray i holds
+candidate c = j + exclude_start[i], where
+
+* c = 0 is the start voxel K0 (enter range 0), and
+* c >= 1 is the voxel entered by step event q = c - 1, events numbered axis-major: the D_x face crossings on x,
+  then the D_y on y, then the D_z on z (D = |K1 - K0| per axis).
+
+Event (a, k), the k-th crossing on axis a, happens at T_a(k) (`walk._event_time`); the per-axis step counts
+after it follow from the merge-rank argument of `walk.py` (one estimate and one exact comparison per other
+axis), so its voxel key is K0 + sign * counts. Its exit range is the next crossing after those counts,
+min_b T_b(count_b) over the axes not yet at K1, or the ray length once the counts reach D. Every value is
+computed with the same rounded operations as `walk.walk_rays`, so the visit set is bit-identical to the
+ordered walk's; only the slot order differs (tests/mapping/test_mapping_visits.py). There is no per-ray table
+to fill (the ordered merge walk scatters every event to its rank), which makes this ~2-3x cheaper.
+
+The slot of the end voxel K1 (the event with every count at D) is invalid for exclude_end rays, so valid slots
+are not a prefix. A ray needs E + 1 - exclude_start slots (E = |K1 - K0|_1), one more than its visit count when
+the end voxel is excluded. A batch outside the merge placement's proven envelope takes the ordered walk
+(`walk.walk_rays`, same visits) inside a `lax.cond`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .walk import Walk, _event_time, _geometry, _prepare, _walk_merge, merge_envelope_ok
+
+_INF = np.inf
+
+
+def visit_slots_needed_np(key_start, key_end, exclude_start) -> np.ndarray:
+    """[N] int64 slots `walk_visits` needs per ray: |K1 - K0|_1 + 1 - exclude_start (at least 1)."""
+    d = np.abs(np.asarray(key_end, np.int64) - np.asarray(key_start, np.int64)).sum(axis=-1)
+    return np.maximum(d + 1 - np.asarray(exclude_start, np.int64), 1)
+
+
+def _tie_min(v0, v1, v2):
+    """min with ties to the higher axis, as the walk selects its next step (`walk._select`): bit-identical to
+    the walk's choice when the candidates are -0.0 and +0.0."""
+    m01 = jnp.where(v0 < v1, v0, v1)
+    return jnp.where(m01 < v2, m01, v2)
+
+
+def _pick(v, a):
+    """v [N, 3], a [N, M] axis -> [N, M] v[i, a[i, j]]."""
+    return jnp.where(a == 0, v[:, 0:1], jnp.where(a == 1, v[:, 1:2], v[:, 2:3]))
+
+
+def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim, check):
+    length, has_len, t0, dt, sd = _geometry(start, end, k0, resolution, region_dim)
+    n = start.shape[0]
+    delta = k1 - k0
+    D = jnp.abs(delta)
+    E = D.sum(axis=-1, dtype=jnp.int32)
+    stuck = exclude_start & (E == 0)
+    s = exclude_start.astype(jnp.int32)
+    x = exclude_end
+    slots = jnp.where(ray_valid, jnp.where(stuck, 1, E + 1 - s), 0)
+    walks = ray_valid & ~stuck & (E > 0)
+    fast_ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, walks)) & ~jnp.any(slots > M)
+
+    j = jnp.arange(M, dtype=jnp.int32)[None, :]
+    c = j + s[:, None]
+    q = c - 1
+    D0 = D[:, 0:1]
+    D01 = D0 + D[:, 1:2]
+    a = (q >= D0).astype(jnp.int32) + (q >= D01).astype(jnp.int32)
+    k = jnp.maximum(q - jnp.where(a == 0, 0, jnp.where(a == 1, D0, D01)), 0)
+    tau = _event_time(_pick(t0, a), _pick(dt, a), k)
+    hl = has_len[:, None]
+    # 1/dt per ray: the estimate only has to land within the one-comparison bracket, and the envelope's margin
+    # (a factor > 500) absorbs the extra rounding of a multiply, so no division per slot
+    inv_dt = jnp.where(dt > 0, 1.0 / jnp.where(dt > 0, dt, 1.0), 0.0)
+    cnt, nxt, sure = [], [], None
+    for b in range(3):
+        t0b, dtb, Db = t0[:, b:b + 1], dt[:, b:b + 1], D[:, b:b + 1]
+        higher = a < b
+        est = jnp.where(hl & (Db > 0), jnp.clip(jnp.round((tau - t0b) * inv_dt[:, b:b + 1]), 0.0,
+                                                 Db.astype(jnp.float64)), 0.0)
+        est = jnp.where(hl, est.astype(jnp.int32), jnp.where(higher, Db, 0))
+        tb = _event_time(t0b, dtb, est)
+        p = (est < Db) & ((tb < tau) | ((tb == tau) & higher))
+        tb1 = _event_time(t0b, dtb, est + 1)
+        cb = est + p.astype(jnp.int32)
+        nb = jnp.where(cb < Db, jnp.where(p, tb1, tb), _INF)
+        is_a = a == b
+        ta1 = _event_time(t0b, dtb, k + 1)
+        cnt.append(jnp.where(is_a, k + 1, cb))
+        nxt.append(jnp.where(is_a, jnp.where(k + 1 < Db, ta1, _INF), nb))
+        if check:
+            # bracket: pred True at est - 1 and False at est + 1 (so the count is est or est + 1)
+            tm = _event_time(t0b, dtb, jnp.maximum(est - 1, 0))
+            below = (est - 1 < 0) | ((est - 1 < Db) & ((tm < tau) | ((tm == tau) & higher)))
+            above = (est + 1 < Db) & ((tb1 < tau) | ((tb1 == tau) & higher))
+            ok = (below & ~above) | is_a
+            sure = ok if sure is None else sure & ok
+    at_end = (cnt[0] == D0) & (cnt[1] == D[:, 1:2]) & (cnt[2] == D[:, 2:3])
+    exit_ = jnp.where(at_end, length[:, None], _tie_min(*nxt))
+    # materialise the per-slot results once: XLA would otherwise fuse the whole count computation into each of
+    # the four outputs (keys, enter, exit, valid) and run it four times
+    cnt, exit_, tau, at_end = lax.optimization_barrier((cnt, exit_, tau, at_end))
+    steps = jnp.stack(cnt, axis=-1)
+    keys = k0[:, None, :] + sd[:, None, :] * steps
+    enter = tau
+    # candidate 0: the start voxel itself
+    first = c == 0
+    tf = jnp.where(D > 0, t0, _INF)
+    t0_first = _tie_min(tf[:, 0], tf[:, 1], tf[:, 2])
+    keys = jnp.where(first[..., None], k0[:, None, :], keys)
+    enter = jnp.where(first, 0.0, enter)
+    exit_ = jnp.where(first, jnp.where((E == 0)[:, None], length[:, None], t0_first[:, None]), exit_)
+    at_end = jnp.where(first, (E == 0)[:, None], at_end)
+    # OHM's stuck ray (K0 == K1 with ExcludeStartVoxel) stepped off K1 first: its end visit enters at +inf
+    st1 = stuck[:, None] & (j == 0)
+    keys = jnp.where(st1[..., None], k1[:, None, :], keys)
+    enter = jnp.where(st1, _INF, enter)
+    exit_ = jnp.where(st1, length[:, None], exit_)
+    at_end = at_end | st1
+    valid = (j < slots[:, None]) & ~(x[:, None] & at_end)
+    if check:
+        fast_ok = fast_ok & jnp.all(sure | ~valid | ~walks[:, None])
+    n_visits = valid.sum(axis=1, dtype=jnp.int32)
+    # range at which the walk enters K1 (the last event, i.e. the latest crossing); what the ordered walk gives
+    # as the exit of its last visit before K1
+    # (merge order is T ascending, ties to the higher axis, so the last event is the latest crossing with ties
+    # to the lower axis: the same bits when the candidates are -0.0 and +0.0)
+    tl = jnp.where(D > 0, _event_time(t0, dt, jnp.maximum(D - 1, 0)), -_INF)
+    e01 = jnp.where(tl[:, 1] > tl[:, 0], tl[:, 1], tl[:, 0])
+    end_enter = jnp.where(tl[:, 2] > e01, tl[:, 2], e01)
+    w = Walk(keys=jnp.where(valid[..., None], keys, 0), enter=jnp.where(valid, enter, 0.0),
+             exit=jnp.where(valid, exit_, 0.0), valid=valid, n_visits=n_visits, overflow=slots > M)
+    return w, end_enter, fast_ok
+
+
+def _ordered(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim):
+    w, _ = _walk_merge(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim,
+                       mode="scan")
+    last = jnp.take_along_axis(w.exit, jnp.maximum(w.n_visits - 1, 0)[:, None], axis=1)[:, 0]
+    # the ordered walk overflows when its visits exceed M; the order-free one needs up to one slot more
+    s = exclude_start.astype(jnp.int32)
+    E = jnp.abs(k1 - k0).sum(axis=-1, dtype=jnp.int32)
+    slots = jnp.where(ray_valid, jnp.where(exclude_start & (E == 0), 1, E + 1 - s), 0)
+    return dataclasses.replace(w, overflow=w.overflow | (slots > M)), last
+
+
+def walk_visits_impl(start, end, key_start, key_end, resolution: float, max_steps: int, exclude_start,
+                     exclude_end, ray_valid=None, region_dim: int = 32, check: bool = False, mode: str = "auto"):
+    """Traceable body of `walk_visits` (for use inside other jitted ops). Returns (Walk, end_enter [N], fast_ok).
+
+    mode "auto": order-free placement where the batch is inside the envelope, else the ordered walk.
+    "merge": order-free placement only (right only where fast_ok). "scan": the ordered fallback only.
+    """
+    a = _prepare(start, end, key_start, key_end, exclude_start, exclude_end, ray_valid)
+    s, e, k0, k1, exs, exe, rv = a
+    args = (s, e, k0, k1, resolution, max_steps, exs, exe, rv, region_dim)
+    if mode == "merge":
+        return _visits(*args, check)
+    if mode == "scan":
+        w, last = _ordered(*args)
+        return w, last, jnp.bool_(True)
+    w, end_enter, ok = _visits(*args, False)
+    w, end_enter = lax.cond(ok, lambda: (w, end_enter), lambda: _ordered(*args))
+    return w, end_enter, ok
+
+
+@partial(jax.jit, static_argnames=("resolution", "max_steps", "region_dim", "check", "mode"))
+def walk_visits(start, end, key_start, key_end, resolution: float, max_steps: int, exclude_start, exclude_end,
+                ray_valid=None, region_dim: int = 32, check: bool = False, mode: str = "auto"):
+    """The visits of N rays, in no particular slot order.
+
+    start, end: [N, 3] float64 m; key_start, key_end: [N, 3] int32; resolution: voxel edge m (static);
+    max_steps: M slots per ray (static; a ray needs `visit_slots_needed_np`); exclude_start, exclude_end,
+    ray_valid: [N] bool. Returns (Walk [N, M] -- the same visits, keys and ranges as `walk.walk_rays`, with
+    valid slots anywhere in the row --, end_enter [N] float64 m -- the range at which the walk enters K1,
+    meaningful for rays that walk --, fast_ok [] bool -- False when the batch took the ordered fallback).
+    """
+    return walk_visits_impl(start, end, key_start, key_end, resolution, max_steps, exclude_start, exclude_end,
+                            ray_valid, region_dim, check, mode)

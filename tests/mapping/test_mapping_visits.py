@@ -1,0 +1,114 @@
+"""The order-free visit set (`visits.walk_visits`) against the ordered scan walk: same visits, bit for bit."""
+
+import jax
+import numpy as np
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+from ftjax.mapping.keys import point_to_key_np
+from ftjax.mapping.params import MapParams
+from ftjax.mapping.visits import visit_slots_needed_np, walk_visits
+from ftjax.mapping.walk import walk_rays_scan
+
+from test_mapping_walk import N_EQ, _flags, _pad, _random_rays, _tie_rays
+
+P = MapParams()
+RES = P.resolution
+M = 64
+
+
+def _visit_rows(keys, enter, exit_, valid):
+    """One ray's valid visits as a sorted list of (key, enter bits, exit bits) tuples."""
+    rows = [(tuple(k), e.view(np.uint64).item(), x.view(np.uint64).item())
+            for k, e, x, v in zip(keys, enter, exit_, valid) if v]
+    return sorted(rows)
+
+
+def _check(s, e, exs=None, exe=None, rv=None, m=M, expect_fast=True, what=""):
+    n = N_EQ
+    s, e = _pad(s, n), _pad(e, n)
+    exs = np.zeros(n, bool) if exs is None else _pad(exs, n)
+    exe = np.zeros(n, bool) if exe is None else _pad(exe, n)
+    rv = np.ones(n, bool) if rv is None else _pad(rv, n)
+    ks, _ = point_to_key_np(s, P)
+    ke, _ = point_to_key_np(e, P)
+    ref = jax.tree.map(np.asarray, walk_rays_scan(s, e, ks, ke, RES, m, exs, exe, rv))
+    results = {}
+    for mode in ("merge", "scan", "auto"):
+        w, end_enter, ok = walk_visits(s, e, ks, ke, RES, m, exs, exe, rv, check=(mode == "merge"), mode=mode)
+        results[mode] = (jax.tree.map(np.asarray, w), np.asarray(end_enter), bool(ok))
+    if expect_fast:
+        assert results["merge"][2], what + ": envelope or bracket check failed"
+    need = visit_slots_needed_np(ks, ke, exs)
+    for mode, (w, end_enter, ok) in results.items():
+        if mode == "merge" and not ok:
+            continue
+        over = np.where(rv, need, 0) > m
+        assert np.array_equal(w.overflow, over | ref.overflow), f"{what} {mode} overflow"
+        assert np.array_equal(w.n_visits[~over], ref.n_visits[~over]), f"{what} {mode} n_visits"
+        for i in np.nonzero(~over)[0]:
+            got = _visit_rows(w.keys[i], w.enter[i], w.exit[i], w.valid[i])
+            exp = _visit_rows(ref.keys[i], ref.enter[i], ref.exit[i], ref.valid[i])
+            assert got == exp, f"{what} {mode}: ray {i} visits differ"
+            # end_enter is the exit of the last visit before K1 when the end voxel is excluded
+            if exe[i] and rv[i] and ref.n_visits[i] > 0:
+                last = ref.exit[i, ref.n_visits[i] - 1]
+                assert end_enter[i].view(np.uint64) == last.view(np.uint64), f"{what} {mode}: end_enter {i}"
+    return ref
+
+
+def test_visits_equal_scan_random_rays_near_and_far():
+    rng = np.random.default_rng(21)
+    for offset in (0.0, 1000.0, np.array([-1000.0, 1000.0, -3.0])):
+        s, e = _random_rays(rng, N_EQ)
+        e = s + (e - s) * 1.4
+        ref = _check(s + offset, e + offset, *_flags(rng, N_EQ), what=f"offset {offset}")
+        assert ref.n_visits.max() > 10
+
+
+def test_visits_equal_scan_adversarial_ties():
+    s, e = _tie_rays()
+    for lo in range(0, len(s), N_EQ):
+        sl = slice(lo, lo + N_EQ)
+        n = len(s[sl])
+        for exs, exe in ((False, False), (True, True), (True, False), (False, True)):
+            _check(s[sl], e[sl], exs=np.full(n, exs), exe=np.full(n, exe), what=f"ties {lo} {exs} {exe}")
+
+
+def test_visits_zero_length_rays():
+    rng = np.random.default_rng(6)
+    s = rng.uniform(-3, 3, (N_EQ, 3))
+    s[: N_EQ // 2] = np.round(s[: N_EQ // 2] / RES) * RES
+    e = s + rng.normal(size=(N_EQ, 3)) * 3e-4
+    e[::4] = s[::4]
+    _check(s, e, *_flags(rng, N_EQ), what="no length")
+
+
+def test_visits_overflow_falls_back_and_flags():
+    rng = np.random.default_rng(9)
+    s = rng.uniform(-3, 3, (N_EQ, 3))
+    e = s + rng.normal(size=(N_EQ, 3)) * 0.8
+    exs, exe, rv = _flags(rng, N_EQ)
+    ks, _ = point_to_key_np(s, P)
+    ke, _ = point_to_key_np(e, P)
+    w, _, ok = walk_visits(s, e, ks, ke, RES, 8, exs, exe, rv)
+    assert not bool(ok) and np.asarray(w.overflow).any()
+    _check(s, e, exs, exe, rv, m=8, expect_fast=False, what="overflow")
+
+
+_far = st.floats(-1100.0, 1100.0, allow_nan=False, width=64)
+
+
+@settings(max_examples=8, deadline=None)
+@given(start=hnp.arrays(np.float64, (N_EQ, 3), elements=_far),
+       delta=hnp.arrays(np.float64, (N_EQ, 3), elements=st.floats(-1.8, 1.8, allow_nan=False)),
+       snap=hnp.arrays(np.int8, (N_EQ,), elements=st.integers(0, 3)),
+       exs=hnp.arrays(np.bool_, (N_EQ,)), exe=hnp.arrays(np.bool_, (N_EQ,)))
+def test_visits_equal_scan_property(start, delta, snap, exs, exe):
+    start = np.where((snap == 1)[:, None], np.round(start / RES) * RES, start)
+    centre = (np.floor(start / RES) + 0.5) * RES
+    diag = np.sign(delta) * np.abs(delta).max(axis=1, keepdims=True)
+    start = np.where((snap == 2)[:, None], centre, start)
+    delta = np.where((snap == 2)[:, None], diag, delta)
+    delta = np.where((snap == 3)[:, None], np.round(delta, 1), delta)
+    _check(start, start + delta, exs=exs, exe=exe, what="property")
