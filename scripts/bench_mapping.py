@@ -117,7 +117,7 @@ def main():
     ap.add_argument("--exact-rays", type=int, default=20_000, help="rays for the (slow) exact ordering")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--block-capacity", type=int, default=16384,
+    ap.add_argument("--block-capacity", type=int, default=65536,
                     help="initial block slots (pre-sized so that the timed run does not recompile for growth)")
     a = ap.parse_args()
     res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed, a.block_capacity)

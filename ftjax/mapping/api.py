@@ -29,8 +29,7 @@ import numpy as np
 from ftjax.errors import CapacityError, InputError
 
 from . import batched as B
-from .blocks import LookupGrid, blocks_of_keys, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, \
-    unpack_block_keys
+from .blocks import DenseGrid, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, unpack_block_keys
 from .rays import RayBatch
 from .state import VoxelMap, grow_capacity, with_index
 
@@ -39,6 +38,7 @@ log = logging.getLogger("ftjax.mapping")
 ORDERINGS = ("batched", "exact")
 DEFAULT_BATCH = {"batched": 4096, "exact": 4096}
 CHUNK_RAYS = 1 << 15          # rays filtered / block-walked / allocated together
+BLOCK_WALK_BUDGET = 1 << 19   # max N*M block-walk slots of one call
 VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
 MIN_STEPS = 16
 MIN_ROWS = 256
@@ -132,33 +132,6 @@ class _Chunk:
         self.sec_range = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
 
 
-def _chunk_blocks(ch: _Chunk, params, acc: dict) -> np.ndarray:
-    """Unique packed keys of every block the chunk's rays may touch (block-resolution walk + samples)."""
-    bd = int(params.block_dim)
-    shift = bd.bit_length() - 1
-    parts = []
-    idx = np.nonzero(ch.valid)[0]
-    if len(idx):
-        bks = ch.ks[idx] >> shift
-        bke = ch.ke[idx] >> shift
-        bsteps = np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1
-        mb = next_pow2(int(bsteps.max()), 4)
-        npad = next_pow2(len(idx), 1024)
-        pad = lambda a, fill=0: np.concatenate([a, np.full((npad - len(a),) + a.shape[1:], fill, a.dtype)])
-        _count_compile(acc, "block_walk", npad, mb)
-        keys, valid, _ = B.block_walk(pad(ch.start[idx]), pad(ch.end[idx]), pad(bks), pad(bke),
-                                      pad(np.ones(len(idx), bool), False), params.resolution * bd, mb,
-                                      params.region_dim)
-        keys, valid = np.asarray(keys), np.asarray(valid)
-        parts.append(pack_block_coords(keys[valid]))
-        parts.append(pack_block_coords(ch.ke[idx] >> shift))
-    if ch.has_sec.any():
-        parts.append(pack_block_coords(ch.sec_key[ch.has_sec] >> shift))
-    if not parts:
-        return np.zeros(0, np.int64)
-    return np.unique(np.concatenate(parts))
-
-
 class _Driver:
     def __init__(self, m: VoxelMap, ordering: str, batch_size: int):
         self.m = m
@@ -170,12 +143,63 @@ class _Driver:
         self.index = m.index
         self.last_exit = m.last_exit
         self.grid = None
-        self.grid_host = None
+        self.grid_sig = ()
+        self.dense = None
         self.chunk_keys = np.zeros(0, np.int64)
 
     # ---- allocation -------------------------------------------------------------------------------------
+    def prepare_chunk(self, ch: _Chunk) -> None:
+        """Allocate every block the chunk's rays can touch and build the chunk's block -> slot lookup.
+
+        The blocks come from walking each ray at block resolution (`batched.mark_blocks`), plus the sample and
+        secondary-sample blocks. When the box of the chunk's block keys is small enough (`DenseGrid`), the walk
+        marks a dense bool grid on the device and the lookup is that box; otherwise (rays kilometres apart) the
+        walked keys come back to the host and the lookup is a compressed `LookupGrid`."""
+        shift = int(self.p.block_dim).bit_length() - 1
+        keys = np.concatenate([ch.ks[ch.valid], ch.ke[ch.valid], ch.sec_key[ch.has_sec]]) >> shift
+        self.chunk_keys = np.zeros(0, np.int64)
+        self.dense = DenseGrid.box(keys.min(axis=0), keys.max(axis=0)) if len(keys) else None
+        self.ensure_blocks(self.predict_blocks(ch) if len(keys) else np.zeros(0, np.int64))
+
+    def predict_blocks(self, ch: _Chunk) -> np.ndarray:
+        """Unique packed keys of the blocks the chunk's walks, samples and secondary samples touch."""
+        p = self.p
+        shift = int(p.block_dim).bit_length() - 1
+        idx = np.nonzero(ch.valid)[0]
+        bks, bke = ch.ks[idx] >> shift, ch.ke[idx] >> shift
+        extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
+        bsteps = np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1
+        bucket = np.maximum(4, 1 << np.ceil(np.log2(np.maximum(bsteps, 1))).astype(np.int64))
+        res_b = p.resolution * int(p.block_dim)
+        touched = None if self.dense is None else np.zeros(self.dense.grid.shape[0], bool)
+        walked = []
+        for mb in np.unique(bucket):
+            g = idx[bucket == mb]
+            gb = np.nonzero(bucket == mb)[0]
+            nmax = max(1024, BLOCK_WALK_BUDGET // int(mb))
+            for s0 in range(0, len(g), nmax):
+                rows, brows = g[s0:s0 + nmax], gb[s0:s0 + nmax]
+                pad = _padder(next_pow2(len(rows), 1024))
+                args = (pad(ch.start[rows]), pad(ch.end[rows]), pad(bks[brows]), pad(bke[brows]),
+                        pad(np.ones(len(rows), bool), False))
+                if touched is not None:
+                    _count_compile(self.acc, "mark_blocks", len(args[0]), int(mb), touched.shape[0])
+                    touched, over = B.mark_blocks(touched, *args, np.zeros((1, 3), np.int32), np.zeros(1, bool),
+                                                  self.dense.bmin, self.dense.gdims, res_b, int(mb), p.region_dim)
+                else:
+                    _count_compile(self.acc, "block_walk", len(args[0]), int(mb))
+                    keys, valid, _ = B.block_walk(*args, res_b, int(mb), p.region_dim)
+                    keys, valid = np.asarray(keys), np.asarray(valid)
+                    walked.append(pack_block_coords(keys[valid]))
+        if touched is not None:
+            t = np.array(touched)
+            t[self.dense.cells(extra)] = True
+            return pack_block_coords(self.dense.coords(np.flatnonzero(t)))
+        return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
+
     def ensure_blocks(self, packed: np.ndarray) -> None:
-        """Allocate the blocks in `packed` (unique int64) that are missing, growing capacity as needed."""
+        """Allocate the blocks in `packed` (unique int64) that are missing, growing capacity as needed, and
+        update the chunk's lookup."""
         missing = self.index.missing(packed)
         if len(missing):
             need = self.index.n_blocks + len(missing)
@@ -187,11 +211,20 @@ class _Driver:
                 self.layers, self.index = mm.layers, mm.index
                 self.acc["block_growths"] = self.acc.get("block_growths", 0) + 1
             self.index = self.index.add(missing)
-        self.chunk_keys = np.union1d(self.chunk_keys, packed)
-        coords = unpack_block_keys(self.chunk_keys)
-        g = build_lookup_grid(coords, self.index.lookup(self.chunk_keys))
-        self.grid_host = g
-        self.grid = tuple(jnp.asarray(a) for a in g.device_args())
+        if self.dense is not None:
+            coords = unpack_block_keys(packed)
+            r = coords.astype(np.int64) - self.dense.bmin
+            if np.any((r < 0) | (r >= self.dense.gdims)):
+                raise AssertionError("a block outside the chunk's key box: the box must contain every walk")
+            self.dense.grid[self.dense.cells(coords)] = self.index.lookup(packed)
+            args = self.dense.device_args()
+        else:
+            self.chunk_keys = np.union1d(self.chunk_keys, packed)
+            coords = unpack_block_keys(self.chunk_keys)
+            args = build_lookup_grid(coords, self.index.lookup(self.chunk_keys)).device_args()
+        # np.array: a private copy, so a later in-place update of the host grid cannot reach a queued op
+        self.grid = tuple(jnp.asarray(np.array(a)) for a in args)
+        self.grid_sig = tuple(int(a.shape[0]) for a in args)
 
     def current_map(self) -> VoxelMap:
         return with_index(self.m, self.index, self.layers).replace(last_exit=self.last_exit)
@@ -225,8 +258,7 @@ class _Driver:
             pad = _padder(n)
             pos = rows - op[3]
             k = max(MIN_NDT_SLOTS, n * ms // op[4])
-            _count_compile(self.acc, "miss_op", C, n, ms, k, entry.shape[0], self.grid_host.axis_table.shape[0],
-                           self.grid_host.grid.shape[0], p)
+            _count_compile(self.acc, "miss_op", C, n, ms, k, entry.shape[0], self.grid_sig, p)
             occ, miss, trav, entry, err = B.miss_op(
                 L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err,
                 pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
@@ -237,8 +269,7 @@ class _Driver:
         if kind == "hit":
             h = entry.shape[0]
             pad = _padder(h)
-            _count_compile(self.acc, "hit_op", C, h, self.grid_host.axis_table.shape[0],
-                           self.grid_host.grid.shape[0], p)
+            _count_compile(self.acc, "hit_op", C, h, self.grid_sig, p)
             self.layers, err = B.hit_op(
                 L, err, pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ke[rows]), pad(ch.has_hit[rows], False),
                 pad(ch.intensity[rows]), entry, pad(ch.sec_key[rows]), pad(ch.sec_range[rows]),
@@ -247,8 +278,7 @@ class _Driver:
         # exact
         n = next_pow2(len(rows), MIN_ROWS)
         pad = _padder(n)
-        _count_compile(self.acc, "exact_op", C, n, ms, self.grid_host.axis_table.shape[0],
-                       self.grid_host.grid.shape[0], p)
+        _count_compile(self.acc, "exact_op", C, n, ms, self.grid_sig, p)
         self.layers, err, self.last_exit = _exact_op(
             L, err, self.last_exit, pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
             pad(ch.valid[rows], False), pad(ch.clipped[rows], False), pad(ch.has_hit[rows], False),
@@ -331,8 +361,7 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
         stats["rejected_outside"] += ch.n_outside
         stats["clipped"] += ch.n_clipped
         stats["secondary"] += int(ch.has_sec.sum())
-        drv.chunk_keys = np.zeros(0, np.int64)
-        drv.ensure_blocks(_chunk_blocks(ch, drv.p, drv.acc))
+        drv.prepare_chunk(ch)
         batches = [drv.plan_batch(ch, b0, min(ch.n, b0 + bs)) for b0 in range(0, ch.n, bs)]
         stats["batches"] += len(batches)
         ops = [op for b in batches for op in b]
@@ -341,13 +370,13 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
         # (kept across a redo, because the miss ops before a failed op were applied and are not re-run)
         entries: dict = {}
         i = 0
-        err = jnp.asarray(0, jnp.int32)
+        err = np.int32(0)
         while i < len(ops):
             errs = []
             for j in range(i, len(ops)):
                 b = ops_batch[j]
                 if b not in entries:
-                    entries[b] = jnp.zeros(next_pow2(len(batches[b][-1][1]), MIN_ROWS), jnp.float64)
+                    entries[b] = np.zeros(next_pow2(len(batches[b][-1][1]), MIN_ROWS))
                 err, entries[b] = drv.run_op(ch, ops[j], err, entries[b])
                 errs.append(err)
             got = np.asarray(jax.device_get(errs))
@@ -357,7 +386,7 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
             first = i + int(bad[0])
             ops[first] = drv.fix(ch, ops[first], int(got[bad[0]]))
             i = first
-            err = jnp.asarray(0, jnp.int32)
+            err = np.int32(0)
         if bar is not None:
             bar.update(ch.n)
     if bar is not None:

@@ -48,11 +48,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import rules
-from .blocks import lookup_rows
+from .blocks import dense_cells, lookup_rows
 from .keys import voxel_centre
 from .layers import Layers
 from .params import MapParams, fdiv, no_fma
-from .walk import walk_rays
+from .visits import walk_visits_impl
 
 F32 = jnp.float32
 F64 = jnp.float64
@@ -105,8 +105,8 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
     """
     C = occ.shape[0]
     bd = int(params.block_dim)
-    w = walk_rays(start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin,
-                  ~clipped_end, ray_valid, params.region_dim)
+    w, end_enter, _ = walk_visits_impl(start, end, key_start, key_end, params.resolution, max_steps,
+                                       params.exclude_origin, ~clipped_end, ray_valid, params.region_dim)
     rows, found = lookup_rows(w.keys, grid, bd, C)
     g = jnp.minimum(rows, C - 1)
     o = occ[g]
@@ -141,11 +141,9 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
 
     # entry range of the sample voxel: exit of the last walked voxel (the walk excludes the sample voxel of an
     # unclipped ray), else the start voxel's exit when exclude-origin skipped it, else 0 (same voxel).
-    n = w.n_visits
-    last = jnp.take_along_axis(w.exit, jnp.maximum(n - 1, 0)[:, None], axis=1)[:, 0]
     same = jnp.all(key_start == key_end, axis=-1)
     fallback = jnp.where(same, 0.0, _start_exit(start, end, key_start, params))
-    ent = jnp.where(n > 0, last, fallback)
+    ent = jnp.where(w.n_visits > 0, end_enter, fallback)
     entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(ent, mode="drop")
     return occ, miss, trav, entry, err_out
 
@@ -325,12 +323,36 @@ def clamp_occupancy(occ, params: MapParams):
 # ----------------------------------------------------------------------------------------------------------------
 # helpers for the driver
 # ----------------------------------------------------------------------------------------------------------------
+def _walk_blocks(start, end, bkey_start, bkey_end, ray_valid, resolution, max_steps, region_dim):
+    w, _, _ = walk_visits_impl(start, end, bkey_start, bkey_end, resolution, max_steps, False, False, ray_valid,
+                               region_dim)
+    return w
+
+
 @partial(jax.jit, static_argnames=("resolution", "max_steps", "region_dim"))
 def block_walk(start, end, bkey_start, bkey_end, ray_valid, resolution: float, max_steps: int, region_dim: int):
-    """The blocks each ray passes, by walking at block resolution.
+    """The blocks each ray passes, by walking at block resolution (order-free slots).
     Returns (keys [N, M, 3] int32, valid [N, M] bool, overflow [N] bool)."""
-    w = walk_rays(start, end, bkey_start, bkey_end, resolution, max_steps, False, False, ray_valid, region_dim)
+    w = _walk_blocks(start, end, bkey_start, bkey_end, ray_valid, resolution, max_steps, region_dim)
     return w.keys, w.valid, w.overflow
+
+
+@partial(jax.jit, static_argnames=("resolution", "max_steps", "region_dim"), donate_argnames=("touched",))
+def mark_blocks(touched, start, end, bkey_start, bkey_end, ray_valid, extra_bkeys, extra_valid, bmin, gdims,
+                resolution: float, max_steps: int, region_dim: int):
+    """Mark, in a DenseGrid-shaped bool array, the cells of every block the rays pass (walked at block
+    resolution) and of extra blocks (sample and secondary-sample blocks).
+
+    touched: [G] bool (donated); start, end: [N, 3] float64; bkey_start, bkey_end: [N, 3] int32 block keys;
+    ray_valid: [N] bool; extra_bkeys: [X, 3] int32; extra_valid: [X] bool; bmin, gdims: the box ([3] int32).
+    Returns (touched, overflow [] bool: a ray needed more than max_steps block slots)."""
+    G = touched.shape[0]
+    w = _walk_blocks(start, end, bkey_start, bkey_end, ray_valid, resolution, max_steps, region_dim)
+    cell, _ = dense_cells(w.keys, bmin, gdims, G)
+    ecell, _ = dense_cells(extra_bkeys, bmin, gdims, G)
+    touched = touched.at[jnp.where(w.valid, cell, G)].set(True, mode="drop")
+    touched = touched.at[jnp.where(extra_valid, ecell, G)].set(True, mode="drop")
+    return touched, jnp.any(w.overflow)
 
 
 @partial(jax.jit, static_argnames=("params", "max_steps"))
@@ -338,7 +360,7 @@ def missing_visits(start, end, key_start, key_end, ray_valid, clipped_end, grid,
                    max_steps: int):
     """Fallback after a MISSING_BLOCK error: the voxel keys [N, M, 3] of visits whose block is not in the grid,
     with a mask [N, M] (rare: only where the block-resolution walk and the voxel walk disagree in a corner)."""
-    w = walk_rays(start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin,
-                  ~clipped_end, ray_valid, params.region_dim)
+    w, _, _ = walk_visits_impl(start, end, key_start, key_end, params.resolution, max_steps,
+                               params.exclude_origin, ~clipped_end, ray_valid, params.region_dim)
     _, found = lookup_rows(w.keys, grid, int(params.block_dim), C)
     return w.keys, w.valid & ~found

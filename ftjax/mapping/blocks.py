@@ -181,20 +181,89 @@ def build_lookup_grid(block_coords: np.ndarray, slots: np.ndarray, table_min: in
                       gd.astype(np.int32))
 
 
+DENSE_GRID_MAX = 1 << 24   # cells (int32 slots: 64 MiB); a chunk whose block box is larger uses LookupGrid
+
+
+@dataclass(frozen=True)
+class DenseGrid:
+    """Dense block -> slot table over the box of block coordinates a chunk of rays can touch (host numpy).
+
+    The box of the rays' start and end keys contains every voxel their walks visit (the walk is monotone per
+    axis), so one box lookup serves the whole chunk. One gather per visit instead of LookupGrid's four.
+
+    grid:  [G] int32 slot of cell ((bz - bmin_z) * gy + (by - bmin_y)) * gx + (bx - bmin_x), or -1; G is a
+           power-of-two bucket >= gx*gy*gz.
+    bmin:  [3] int32 the box's lowest block coordinate.  gdims: [3] int32 (gx, gy, gz).
+    """
+
+    grid: np.ndarray
+    bmin: np.ndarray
+    gdims: np.ndarray
+
+    def device_args(self):
+        return (self.grid, self.bmin, self.gdims)
+
+    @staticmethod
+    def box(block_lo: np.ndarray, block_hi: np.ndarray, grid_min: int = 1 << 12) -> "DenseGrid | None":
+        """An all -1 grid over [block_lo, block_hi] (inclusive), or None when it would exceed DENSE_GRID_MAX."""
+        lo = np.asarray(block_lo, np.int64)
+        dims = np.asarray(block_hi, np.int64) - lo + 1
+        cells = int(np.prod(dims))
+        if cells > DENSE_GRID_MAX:
+            return None
+        return DenseGrid(np.full(next_pow2(cells, grid_min), -1, np.int32), lo.astype(np.int32),
+                         dims.astype(np.int32))
+
+    def cells(self, block_coords: np.ndarray) -> np.ndarray:
+        """[K, 3] block coords inside the box -> [K] int64 cell indices."""
+        r = np.asarray(block_coords, np.int64) - self.bmin
+        gx, gy, _ = (int(v) for v in self.gdims)
+        return (r[:, 2] * gy + r[:, 1]) * gx + r[:, 0]
+
+    def coords(self, cells: np.ndarray) -> np.ndarray:
+        """Inverse of `cells`: [K] cell indices -> [K, 3] int32 block coords."""
+        c = np.asarray(cells, np.int64)
+        gx, gy, _ = (int(v) for v in self.gdims)
+        x = c % gx
+        y = (c // gx) % gy
+        z = c // (gx * gy)
+        return (np.stack([x, y, z], axis=-1) + self.bmin).astype(np.int32)
+
+
+def dense_cells(block_keys, bmin, gdims, size: int):
+    """Device side: block coords [..., 3] int32 -> (cell [...] int32, inside [...] bool) of a DenseGrid box;
+    cells outside the box are `size` (a scatter with mode='drop' ignores them)."""
+    import jax.numpy as jnp
+
+    rel = block_keys - bmin
+    inside = jnp.all((rel >= 0) & (rel < gdims), axis=-1)
+    cell = (rel[..., 2] * gdims[1] + rel[..., 1]) * gdims[0] + rel[..., 0]
+    return jnp.where(inside, cell, size).astype(jnp.int32), inside
+
+
 def lookup_rows(keys, grid_args, block_dim: int, sentinel: int):
     """Device side (jnp, jit-friendly): voxel keys -> layer rows through a LookupGrid.
 
     keys: [..., 3] int32 global voxel index. grid_args: LookupGrid.device_args() as device arrays.
     block_dim: static power of two. sentinel: row returned for keys whose block is not in the grid (use the
     layer capacity, so that scatters with mode='drop' ignore it).
+    grid_args may also be DenseGrid.device_args() (3 arrays instead of 6).
     Returns (rows [...] int32, found [...] bool).
     """
     import jax.numpy as jnp
 
-    table, off, amin, alen, grid, gd = grid_args
     shift = int(block_dim).bit_length() - 1
     b = jnp.right_shift(keys, shift)                  # arithmetic shift == floor division for negatives
     local = keys - jnp.left_shift(b, shift)
+    if len(grid_args) == 3:
+        grid, bmin, gdims = grid_args
+        cell, inside = dense_cells(b, bmin, gdims, grid.shape[0])
+        slot = grid[jnp.minimum(cell, grid.shape[0] - 1)]
+        found = inside & (slot >= 0)
+        row = (slot * block_dim + local[..., 2]) * block_dim
+        row = (row + local[..., 1]) * block_dim + local[..., 0]
+        return jnp.where(found, row, sentinel).astype(jnp.int32), found
+    table, off, amin, alen, grid, gd = grid_args
     rel = b - amin
     inside = jnp.all((rel >= 0) & (rel < alen), axis=-1)
     rel = jnp.clip(rel, 0, alen - 1)

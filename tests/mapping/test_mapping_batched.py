@@ -160,8 +160,8 @@ def test_unpredicted_block_is_allocated_and_redone(monkeypatch, ordering):
     s = np.array([[2.0, 2.0, 0.85], [1.65, 2.2, 0.85], [1.9, 1.9, 1.9]])   # (1.6, 1.6) is a block corner
     rays = RayBatch(o, s, np.ones(3, np.float32), np.zeros(3, np.uint8))
     ref = integrate(new_map(P_NDT), rays, ordering)
-    orig = api._chunk_blocks
-    monkeypatch.setattr(api, "_chunk_blocks", lambda ch, p, acc: orig(ch, p, acc)[:1])
+    orig = api._Driver.predict_blocks
+    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, ch: orig(self, ch)[:1])
     got = integrate(new_map(P_NDT), rays, ordering)
     assert got.stats.redos > 0
     assert got.num_blocks == ref.num_blocks
