@@ -3,7 +3,8 @@
 Forest-like rays: a sensor moving along a path at 0.7 m height, rays to the ground plane, to tree trunks
 (vertical cylinders) and to random vegetation points, with log-normal lengths of mean ~7.5 m at 0.1 m voxels.
 For each configuration (occupancy-only = ndt False, full NDT-TM) and ordering, the map is integrated once to
-compile (warm-up on the same rays) and then timed on a fresh map (pre-sized: --block-capacity).
+compile (warm-up on the same rays) and then timed on a fresh map (pre-sized: --block-capacity, allocated before
+the clock starts).
 
     python scripts/bench_mapping.py --rays 300000 --orderings batched,exact --exact-rays 20000
 """
@@ -90,8 +91,11 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
             t_first = time.perf_counter() - t0
             compiles = m.stats.compiles
             del m
+            # the pre-sized map is allocated (and its pages touched) before the clock starts
+            m0 = new_map(params, block_capacity)
+            jax.block_until_ready(m0.layers)
             t0 = time.perf_counter()
-            m = integrate(new_map(params, block_capacity), rays, ordering=ordering, batch_size=batch_size)
+            m = integrate(m0, rays, ordering=ordering, batch_size=batch_size)
             jax.block_until_ready(m.layers.occ)
             t = time.perf_counter() - t0
             rec = {"config": "ndt_tm" if ndt else "occupancy", "ordering": ordering, "rays": n,

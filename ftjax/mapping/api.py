@@ -32,6 +32,7 @@ from . import batched as B
 from .blocks import DenseGrid, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, unpack_block_keys
 from .rays import RayBatch
 from .state import VoxelMap, grow_capacity, with_index
+from .visits import visit_slots_needed_np
 
 log = logging.getLogger("ftjax.mapping")
 
@@ -39,12 +40,16 @@ ORDERINGS = ("batched", "exact")
 DEFAULT_BATCH = {"batched": 4096, "exact": 4096}
 CHUNK_RAYS = 1 << 15          # rays filtered / block-walked / allocated together
 BLOCK_WALK_BUDGET = 1 << 19   # max N*M block-walk slots of one call
+SEG_SLOTS = 32               # visit slots of one segment row (see plan_segments)
+SEG_ROW_QUANTUM = 2048       # segment rows of an op are padded to a multiple of this (few compiled shapes)
+SEG_MAX_ROWS = 1 << 16       # segment rows of one op (bounds device temporaries)
 VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
 MIN_STEPS = 16
 MIN_ROWS = 256
 MIN_VISITS = 1 << 14          # a miss op has at least max(8, MIN_VISITS // M) rows (the long-ray tail is small)
 MIN_NDT_SLOTS = 256
-NDT_FRACTION = 8              # miss op: room for N*M/8 visits that need the NDT likelihood (grows on overflow)
+NDT_FRACTION = 32             # miss op: room for 1/32 of the slots needing the NDT likelihood (forest rays: <1%;
+                              # on overflow the driver redoes the op with 8x the room and keeps it)
 
 _SEEN_SIGNATURES: set = set()
 
@@ -120,6 +125,7 @@ class _Chunk:
         self.n_outside = int((finite & ~self.valid).sum())
         self.n_clipped = int(self.clipped.sum())
         self.steps = np.where(self.valid, np.abs(self.ke.astype(np.int64) - self.ks).sum(axis=1) + 1, 0)
+        self.slots = np.where(self.valid, visit_slots_needed_np(self.ks, self.ke, params.exclude_origin), 0)
         # secondary samples: at the voxel of the original (unclipped) secondary point, range of the original ray
         sec = (rays.return_number > 0) & finite if params.secondary else np.zeros(n, bool)
         self.sec_key, vsec = point_to_key_np(np.where(finite[:, None], rays.samples, 0.0), params)
@@ -144,6 +150,8 @@ class _Driver:
         self.last_exit = m.last_exit
         self.grid = None
         self.grid_sig = ()
+        self.block_coords = None
+        self.ndt_fraction = NDT_FRACTION
         self.dense = None
         self.chunk_keys = np.zeros(0, np.int64)
 
@@ -224,6 +232,8 @@ class _Driver:
             args = build_lookup_grid(coords, self.index.lookup(self.chunk_keys)).device_args()
         # np.array: a private copy, so a later in-place update of the host grid cannot reach a queued op
         self.grid = tuple(jnp.asarray(np.array(a)) for a in args)
+        if len(missing) or self.block_coords is None:
+            self.block_coords = jnp.asarray(np.array(self.index.coords))
         self.grid_sig = tuple(int(a.shape[0]) for a in args)
 
     def current_map(self) -> VoxelMap:
@@ -235,16 +245,39 @@ class _Driver:
         if self.ordering == "exact":
             ms = next_pow2(int(ch.steps[rows].max(initial=1)), MIN_STEPS)
             return [("exact", rows, ms)]
-        ops = []
         vrows = rows[ch.valid[rows]]
-        if len(vrows):
-            bucket = np.maximum(MIN_STEPS, 1 << np.ceil(np.log2(np.maximum(ch.steps[vrows], 1))).astype(np.int64))
-            for mb in np.unique(bucket):
-                g = vrows[bucket == mb]
-                nmax = max(MIN_ROWS, VISIT_BUDGET // int(mb))
-                for s0 in range(0, len(g), nmax):
-                    ops.append(("miss", g[s0:s0 + nmax], int(mb), b0, NDT_FRACTION))
+        ops = self.plan_segments(ch, vrows, b0) if len(vrows) else []
         ops.append(("hit", rows, 0, b0))
+        return ops
+
+    def plan_segments(self, ch: _Chunk, vrows: np.ndarray, b0: int) -> list:
+        """Miss ops of segment rows: each ray's visit slots cut into rows of SEG_SLOTS (one static width for
+        every ray length, so padding is at most one row per ray), split at ray boundaries into ops of at most
+        SEG_MAX_ROWS rows. op = ("seg", row -> chunk ray, SEG_SLOTS, b0, row slot offsets)."""
+        nseg = -(-ch.slots[vrows] // SEG_SLOTS)
+        ops = []
+        start = 0
+        while start < len(vrows):
+            cum = np.cumsum(nseg[start:])
+            stop = start + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
+            ns = nseg[start:stop]
+            row_ray = np.repeat(vrows[start:stop], ns)
+            first = np.cumsum(ns) - ns
+            j0 = ((np.arange(len(row_ray)) - np.repeat(first, ns)) * SEG_SLOTS).astype(np.int32)
+            ops.append(("seg", row_ray, SEG_SLOTS, b0, j0))
+            start = stop
+        return ops
+
+    def plan_grouped(self, ch: _Chunk, vrows: np.ndarray, b0: int) -> list:
+        """Miss ops with one row per ray, grouped by power-of-two slot buckets (the ordered walk as fallback):
+        for rays the segment rows cannot take."""
+        ops = []
+        bucket = np.maximum(MIN_STEPS, 1 << np.ceil(np.log2(np.maximum(ch.steps[vrows], 1))).astype(np.int64))
+        for mb in np.unique(bucket):
+            g = vrows[bucket == mb]
+            nmax = max(MIN_ROWS, VISIT_BUDGET // int(mb))
+            for s0 in range(0, len(g), nmax):
+                ops.append(("miss", g[s0:s0 + nmax], int(mb), b0))
         return ops
 
     # ---- op execution -------------------------------------------------------------------------------------
@@ -253,17 +286,25 @@ class _Driver:
         L = self.layers
         C = L.occ.shape[0]
         p = self.p
-        if kind == "miss":
-            n = next_pow2(len(rows), max(8, MIN_VISITS // ms))
+        if kind in ("miss", "seg"):
+            seg = kind == "seg"
+            if seg:
+                n = -(-len(rows) // SEG_ROW_QUANTUM) * SEG_ROW_QUANTUM
+                j0 = _padder(n)(op[4])
+                pos = np.where(op[4] == 0, rows - op[3], entry.shape[0])
+            else:
+                n = next_pow2(len(rows), max(8, MIN_VISITS // ms))
+                j0 = None
+                pos = rows - op[3]
             pad = _padder(n)
-            pos = rows - op[3]
-            k = max(MIN_NDT_SLOTS, n * ms // op[4])
-            _count_compile(self.acc, "miss_op", C, n, ms, k, entry.shape[0], self.grid_sig, p)
+            k = max(MIN_NDT_SLOTS, n * ms // self.ndt_fraction)
+            _count_compile(self.acc, kind, C, n, ms, k, entry.shape[0], self.grid_sig, p)
             occ, miss, trav, entry, err = B.miss_op(
                 L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err,
                 pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
                 pad(ch.valid[rows], False), pad(ch.clipped[rows], False),
-                pad(pos.astype(np.int32), entry.shape[0]), self.grid, params=p, max_steps=ms, ndt_slots=k)
+                pad(pos.astype(np.int32), entry.shape[0]), j0, self.grid, self.block_coords, params=p,
+                max_steps=ms, ndt_slots=k)
             self.layers = L.replace(occ=occ, miss=miss, trav=trav)
             return err, entry
         if kind == "hit":
@@ -286,21 +327,29 @@ class _Driver:
             self.grid, params=p, max_steps=ms)
         return err, entry
 
-    def fix(self, ch: _Chunk, op, bits: int):
-        """Make a failed op succeed on redo. Returns the (possibly modified) op."""
+    def fix(self, ch: _Chunk, op, bits: int) -> list:
+        """Make a failed op succeed on redo. Returns the op(s) that replace it."""
         kind, rows, ms = op[0], op[1], op[2]
         p = self.p
         self.acc["redos"] = self.acc.get("redos", 0) + 1
+        if bits & B.MapError.NEEDS_ORDERED:
+            log.info("rays outside the order-free walk's envelope; redoing their batch with the ordered walk")
+            return self.plan_grouped(ch, np.unique(rows), op[3])
         if bits & B.MapError.NDT_OVERFLOW:
-            log.info("NDT visit capacity 1/%d of the slots overflowed; redoing with room for all", op[4])
-            return op[:4] + (1,)
+            new = max(1, self.ndt_fraction // 8)
+            log.info("NDT visit capacity 1/%d of the slots overflowed; redoing with 1/%d", self.ndt_fraction, new)
+            self.ndt_fraction = new
+            return [op]
         if bits & B.MapError.WALK_OVERFLOW:
             log.warning("walk overflow with max_steps=%d; redoing with %d", ms, 2 * ms)
-            return (kind, rows, 2 * ms) + tuple(op[3:])
+            return [(kind, rows, 2 * ms) + tuple(op[3:])]
         if bits & B.MapError.MISSING_BLOCK:
             shift = int(p.block_dim).bit_length() - 1
             parts = [ch.ke[rows][ch.has_hit[rows]] >> shift, ch.sec_key[rows][ch.has_sec[rows]] >> shift]
-            if kind in ("miss", "exact"):
+            if kind in ("miss", "exact", "seg"):
+                if kind == "seg":   # whole rays, one row each
+                    rows = np.unique(rows)
+                    ms = next_pow2(int(ch.steps[rows].max()), MIN_STEPS)
                 n = next_pow2(len(rows), MIN_ROWS)
                 pad = _padder(n)
                 keys, mask = B.missing_visits(pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]),
@@ -312,7 +361,7 @@ class _Driver:
             packed = np.unique(pack_block_coords(np.concatenate(parts)))
             log.info("redo: %d block(s) the block walk did not predict", len(self.index.missing(packed)))
             self.ensure_blocks(packed)
-            return op
+            return [op]
         raise CapacityError(f"mapping update failed with error bits {B.MapError(bits)!r}")
 
 
@@ -384,7 +433,9 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
             if len(bad) == 0:
                 break
             first = i + int(bad[0])
-            ops[first] = drv.fix(ch, ops[first], int(got[bad[0]]))
+            new_ops = drv.fix(ch, ops[first], int(got[bad[0]]))
+            ops[first:first + 1] = new_ops
+            ops_batch[first:first + 1] = [ops_batch[first]] * len(new_ops)
             i = first
             err = np.int32(0)
         if bar is not None:

@@ -46,6 +46,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from . import rules
 from .blocks import dense_cells, lookup_rows
@@ -64,6 +65,7 @@ class MapError(enum.IntFlag):
     MISSING_BLOCK = 1      # a visit / sample falls in a block that is not allocated (or not in the grid)
     WALK_OVERFLOW = 2      # a ray needs more visit slots than the op's max_steps
     NDT_OVERFLOW = 4       # more NDT-rule visits than the op's ndt_slots capacity
+    NEEDS_ORDERED = 8      # segmented rows outside the order-free walk's envelope: redo them unsegmented
 
 
 def _ray_length(start, end):
@@ -83,20 +85,42 @@ def _start_exit(start, end, key_start, params: MapParams):
     return jnp.clip(jnp.min(t, axis=-1), 0.0, length)
 
 
+def compact_rows(mask, size: int):
+    """Flat indices of the True entries of mask [N, M], in row-major order, padded with N*M to `size`; and
+    their count. (A row-wise prefix sum plus one scatter: on CPU ~2.5x cheaper than `jnp.nonzero`, whose
+    flat prefix sum is a log-depth scan over all N*M entries.) Entries beyond `size` are dropped; the caller
+    checks the count."""
+    n, m = mask.shape
+    x = mask.astype(jnp.int32)
+    rank = jnp.cumsum(x, axis=1) - x
+    per_row = x.sum(axis=1)
+    off = jnp.cumsum(per_row) - per_row
+    pos = jnp.where(mask, off[:, None] + rank, size).ravel()
+    src = jnp.arange(n * m, dtype=jnp.int32)
+    idx = jnp.full(size, n * m, jnp.int32).at[pos].set(src, mode="drop", unique_indices=True)
+    return idx, jnp.sum(per_row)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # 1. miss phase
 # ----------------------------------------------------------------------------------------------------------------
 @partial(jax.jit, static_argnames=("params", "max_steps", "ndt_slots"),
          donate_argnames=("occ", "miss", "trav", "entry"))
 def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key_start, key_end, ray_valid,
-            clipped_end, batch_pos, grid, params: MapParams, max_steps: int, ndt_slots: int):
+            clipped_end, batch_pos, slot_offset, grid, block_coords, params: MapParams, max_steps: int,
+            ndt_slots: int):
     """Walk one group of rays and apply their misses (order-free) against the current state.
 
     occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
     entry: [H] float64 per batch position, the entry range of each ray's sample voxel (donated, written at
       batch_pos). err: [] int32 sticky MapError bits.
-    start, end: [N, 3] float64 (filtered rays); key_start, key_end: [N, 3] int32; ray_valid, clipped_end: [N]
-    bool; batch_pos: [N] int32 (H for padding). grid: LookupGrid.device_args().
+    Rows: start, end: [N, 3] float64 (filtered rays); key_start, key_end: [N, 3] int32; ray_valid, clipped_end:
+    [N] bool; batch_pos: [N] int32 (H for padding, and for every row of a ray but its first).
+    slot_offset: None (one row per ray, M >= its slots) or [N] int32: row i holds the visit slots
+      slot_offset[i] .. + M - 1 of its ray (segment rows, `visits.walk_visits_impl`); rays outside the
+      order-free envelope then set NEEDS_ORDERED.
+    grid: the chunk's lookup (`DenseGrid` or `LookupGrid` device_args()). block_coords: [B_cap, 3] int32 block
+    coordinate of each storage slot.
     ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
       samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K.
     Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
@@ -105,47 +129,72 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
     """
     C = occ.shape[0]
     bd = int(params.block_dim)
-    w, end_enter, _ = walk_visits_impl(start, end, key_start, key_end, params.resolution, max_steps,
-                                       params.exclude_origin, ~clipped_end, ray_valid, params.region_dim)
-    rows, found = lookup_rows(w.keys, grid, bd, C)
+    missing_row = C + 1
+
+    def row_and_chord(w):
+        # the walk's only per-slot output: layer row (C: no visit, C + 1: block not in the lookup) in the low
+        # 32 bits, the float32 chord (traversal length) in the high 32, so XLA computes every slot once
+        rows, found = lookup_rows(w.keys, grid, bd, C)
+        r = jnp.where(w.valid, jnp.where(found, rows, missing_row), C).astype(U32)
+        chord = lax.bitcast_convert_type((w.exit - w.enter).astype(F32), U32)
+        return r.astype(jnp.uint64) | (chord.astype(jnp.uint64) << 32)
+
+    packed, n_vis, overflow, end_enter, fast_ok = walk_visits_impl(
+        start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin, ~clipped_end,
+        ray_valid, params.region_dim, reduce=row_and_chord, slot_offset=slot_offset)
+    rows = (packed & 0xFFFFFFFF).astype(jnp.int32)
+    chord = lax.bitcast_convert_type((packed >> 32).astype(U32), F32)
+    bits = jnp.where(jnp.any(rows == missing_row), int(MapError.MISSING_BLOCK), 0)
+    bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
+    if slot_offset is not None:
+        bits = jnp.where(fast_ok, bits, int(MapError.NEEDS_ORDERED))
+    visit = rows < C
     g = jnp.minimum(rows, C - 1)
     o = occ[g]
-    bits = jnp.where(jnp.any(w.valid & ~found), int(MapError.MISSING_BLOCK), 0)
-    bits = bits | jnp.where(jnp.any(w.overflow), int(MapError.WALK_OVERFLOW), 0)
     delta = jnp.full(o.shape, params.miss_value, F32)
     is_miss = jnp.ones(o.shape, bool)
     if params.ndt:
         # only voxels with enough samples use the NDT rule: compact them (few) before the float64 likelihoods
-        need = (w.valid & found & (o != jnp.inf) & (count[g] >= params.sample_threshold)).ravel()
-        nv = need.shape[0]
-        bits = bits | jnp.where(jnp.sum(need.astype(jnp.int32)) > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
-        (idx,) = jnp.nonzero(need, size=ndt_slots, fill_value=nv)
+        need = visit & (o != jnp.inf) & (count[g] >= params.sample_threshold)
+        nv = need.size
+        idx, n_need = compact_rows(need, ndt_slots)
+        bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
         ic = jnp.minimum(idx, nv - 1)
         gk = g.ravel()[ic]
         ray = ic // max_steps
-        keys = w.keys.reshape(-1, 3)[ic]
+        keys = row_keys(gk, block_coords, bd)
         mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
         d_k, m_k = rules.miss_increment(o.ravel()[ic], cov[gk], mean_pos, count[gk], start[ray], end[ray], params)
         delta = delta.ravel().at[idx].set(d_k, mode="drop").reshape(o.shape)
         is_miss = is_miss.ravel().at[idx].set(m_k, mode="drop").reshape(o.shape)
     err_out = (err | bits).astype(jnp.int32)
     ok = err_out == 0
-    rows = jnp.where(w.valid & ok, rows, C)
+    rows = jnp.where(visit & ok, rows, C)
     # unobserved voxels start from 0 (OHM: first miss sets v = m); then the increments in ray order
     occ = occ.at[jnp.where(o == jnp.inf, rows, C)].set(F32(0.0), mode="drop")
     occ = occ.at[rows].add(delta, mode="drop")
     if params.ndt_tm:
         miss = miss.at[rows].add(is_miss.astype(U32), mode="drop")
     if params.traversal:
-        trav = trav.at[rows].add((w.exit - w.enter).astype(F32), mode="drop")
+        trav = trav.at[rows].add(chord, mode="drop")
 
-    # entry range of the sample voxel: exit of the last walked voxel (the walk excludes the sample voxel of an
-    # unclipped ray), else the start voxel's exit when exclude-origin skipped it, else 0 (same voxel).
+    # entry range of the sample voxel: the range at which the walk enters it (the walk excludes the sample voxel
+    # of an unclipped ray), else the start voxel's exit when exclude-origin skipped every visit, else 0 (same
+    # voxel).
     same = jnp.all(key_start == key_end, axis=-1)
     fallback = jnp.where(same, 0.0, _start_exit(start, end, key_start, params))
-    ent = jnp.where(w.n_visits > 0, end_enter, fallback)
+    ent = jnp.where(n_vis > 0, end_enter, fallback)
     entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(ent, mode="drop")
     return occ, miss, trav, entry, err_out
+
+
+def row_keys(rows, block_coords, block_dim: int):
+    """Layer rows [...] int32 -> global voxel keys [..., 3] int32 (inverse of `blocks.lookup_rows`)."""
+    shift = int(block_dim).bit_length() - 1
+    m = block_dim - 1
+    slot = rows >> (3 * shift)
+    local = jnp.stack([rows & m, (rows >> shift) & m, (rows >> (2 * shift)) & m], axis=-1)
+    return (block_coords[slot] << shift) + local
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -54,7 +54,8 @@ def _pick(v, a):
     return jnp.where(a == 0, v[:, 0:1], jnp.where(a == 1, v[:, 1:2], v[:, 2:3]))
 
 
-def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim, check):
+def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim, check,
+            barrier=True, j0=None):
     length, has_len, t0, dt, sd = _geometry(start, end, k0, resolution, region_dim)
     n = start.shape[0]
     delta = k1 - k0
@@ -65,9 +66,15 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
     x = exclude_end
     slots = jnp.where(ray_valid, jnp.where(stuck, 1, E + 1 - s), 0)
     walks = ray_valid & ~stuck & (E > 0)
-    fast_ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, walks)) & ~jnp.any(slots > M)
-
-    j = jnp.arange(M, dtype=jnp.int32)[None, :]
+    fast_ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, walks))
+    if j0 is None:
+        fast_ok = fast_ok & ~jnp.any(slots > M)
+        overflow = slots > M
+        j = jnp.arange(M, dtype=jnp.int32)[None, :]
+    else:
+        # a segment row: slots j0 .. j0 + M - 1 of its ray (the caller covers every slot of every ray)
+        overflow = jnp.zeros(n, bool)
+        j = jnp.arange(M, dtype=jnp.int32)[None, :] + j0[:, None]
     c = j + s[:, None]
     q = c - 1
     D0 = D[:, 0:1]
@@ -82,19 +89,20 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
     cnt, nxt, sure = [], [], None
     for b in range(3):
         t0b, dtb, Db = t0[:, b:b + 1], dt[:, b:b + 1], D[:, b:b + 1]
+        is_a = a == b
         higher = a < b
         est = jnp.where(hl & (Db > 0), jnp.clip(jnp.round((tau - t0b) * inv_dt[:, b:b + 1]), 0.0,
                                                  Db.astype(jnp.float64)), 0.0)
         est = jnp.where(hl, est.astype(jnp.int32), jnp.where(higher, Db, 0))
-        tb = _event_time(t0b, dtb, est)
-        p = (est < Db) & ((tb < tau) | ((tb == tau) & higher))
+        # one crossing time serves both: T_b(est) for the comparison on the other axes, T_a(k + 1) (the next
+        # crossing after this event) on the event's own axis
+        mb = jnp.where(is_a, k + 1, est)
+        tb = _event_time(t0b, dtb, mb)
+        p = ~is_a & (est < Db) & ((tb < tau) | ((tb == tau) & higher))
+        cb = mb + p.astype(jnp.int32)
         tb1 = _event_time(t0b, dtb, est + 1)
-        cb = est + p.astype(jnp.int32)
-        nb = jnp.where(cb < Db, jnp.where(p, tb1, tb), _INF)
-        is_a = a == b
-        ta1 = _event_time(t0b, dtb, k + 1)
-        cnt.append(jnp.where(is_a, k + 1, cb))
-        nxt.append(jnp.where(is_a, jnp.where(k + 1 < Db, ta1, _INF), nb))
+        cnt.append(cb)
+        nxt.append(jnp.where(cb < Db, jnp.where(p, tb1, tb), _INF))
         if check:
             # bracket: pred True at est - 1 and False at est + 1 (so the count is est or est + 1)
             tm = _event_time(t0b, dtb, jnp.maximum(est - 1, 0))
@@ -104,9 +112,10 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
             sure = ok if sure is None else sure & ok
     at_end = (cnt[0] == D0) & (cnt[1] == D[:, 1:2]) & (cnt[2] == D[:, 2:3])
     exit_ = jnp.where(at_end, length[:, None], _tie_min(*nxt))
-    # materialise the per-slot results once: XLA would otherwise fuse the whole count computation into each of
-    # the four outputs (keys, enter, exit, valid) and run it four times
-    cnt, exit_, tau, at_end = lax.optimization_barrier((cnt, exit_, tau, at_end))
+    if barrier:
+        # materialise the per-slot results once: XLA would otherwise fuse the whole count computation into each
+        # of the four outputs (keys, enter, exit, valid) and run it four times
+        cnt, exit_, tau, at_end = lax.optimization_barrier((cnt, exit_, tau, at_end))
     steps = jnp.stack(cnt, axis=-1)
     keys = k0[:, None, :] + sd[:, None, :] * steps
     enter = tau
@@ -127,7 +136,10 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
     valid = (j < slots[:, None]) & ~(x[:, None] & at_end)
     if check:
         fast_ok = fast_ok & jnp.all(sure | ~valid | ~walks[:, None])
-    n_visits = valid.sum(axis=1, dtype=jnp.int32)
+    # closed form (a reduction over the slots would make XLA recompute every slot in a second loop)
+    n_visits = jnp.where(ray_valid, jnp.where(stuck, 1 - x.astype(jnp.int32), E + 1 - s - x.astype(jnp.int32)),
+                         0)
+    n_visits = (n_visits if j0 is not None else jnp.minimum(n_visits, M)).astype(jnp.int32)
     # range at which the walk enters K1 (the last event, i.e. the latest crossing); what the ordered walk gives
     # as the exit of its last visit before K1
     # (merge order is T ascending, ties to the higher axis, so the last event is the latest crossing with ties
@@ -136,7 +148,7 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
     e01 = jnp.where(tl[:, 1] > tl[:, 0], tl[:, 1], tl[:, 0])
     end_enter = jnp.where(tl[:, 2] > e01, tl[:, 2], e01)
     w = Walk(keys=jnp.where(valid[..., None], keys, 0), enter=jnp.where(valid, enter, 0.0),
-             exit=jnp.where(valid, exit_, 0.0), valid=valid, n_visits=n_visits, overflow=slots > M)
+             exit=jnp.where(valid, exit_, 0.0), valid=valid, n_visits=n_visits, overflow=overflow)
     return w, end_enter, fast_ok
 
 
@@ -152,15 +164,44 @@ def _ordered(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_
 
 
 def walk_visits_impl(start, end, key_start, key_end, resolution: float, max_steps: int, exclude_start,
-                     exclude_end, ray_valid=None, region_dim: int = 32, check: bool = False, mode: str = "auto"):
+                     exclude_end, ray_valid=None, region_dim: int = 32, check: bool = False, mode: str = "auto",
+                     reduce=None, slot_offset=None):
     """Traceable body of `walk_visits` (for use inside other jitted ops). Returns (Walk, end_enter [N], fast_ok).
 
     mode "auto": order-free placement where the batch is inside the envelope, else the ordered walk.
     "merge": order-free placement only (right only where fast_ok). "scan": the ordered fallback only.
+    reduce: optional function Walk -> per-slot array(s). When given, the result is (reduce(Walk), n_visits,
+      overflow, end_enter, fast_ok) and the Walk is never materialised: with ONE per-slot output, XLA computes
+      each slot once in a single loop (every extra per-slot output would repeat the whole computation).
+    slot_offset: optional [N] int32, with reduce. Row i then holds slots slot_offset[i] .. + max_steps - 1 of its
+      ray (a long ray spread over several rows: rows of one short width keep the padding small). The caller
+      covers every slot of every ray; there is no ordered fallback (where fast_ok is False the result is
+      wrong and the caller must redo the rays unsegmented).
     """
     a = _prepare(start, end, key_start, key_end, exclude_start, exclude_end, ray_valid)
     s, e, k0, k1, exs, exe, rv = a
     args = (s, e, k0, k1, resolution, max_steps, exs, exe, rv, region_dim)
+    if slot_offset is not None:
+        j0 = jnp.asarray(slot_offset, jnp.int32)
+        w, end_enter, ok = _visits(*args, False, barrier=False, j0=j0)
+        # reduce's output goes through a cond so that XLA materialises it once: otherwise the whole walk would be
+        # fused into each of its consumers (an optimization_barrier does not survive XLA CPU's pipeline)
+        out = lax.cond(ok, lambda: reduce(_visits(*args, False, barrier=False, j0=j0)[0]),
+                       lambda: jax.tree.map(jnp.zeros_like, reduce(w)))
+        return out, w.n_visits, w.overflow, end_enter, ok
+    if reduce is not None:
+        # only the per-ray envelope test of this call is live (XLA drops its per-slot part); the slots are
+        # computed inside the branch, so that they fuse with `reduce` into one loop
+        ok = _visits(*args, False, barrier=False)[2]
+
+        def fast():
+            w, end_enter, _ = _visits(*args, False, barrier=False)
+            return reduce(w), w.n_visits, w.overflow, end_enter
+
+        def ordered():
+            wo, last = _ordered(*args)
+            return reduce(wo), wo.n_visits, wo.overflow, last
+        return lax.cond(ok, fast, ordered) + (ok,)
     if mode == "merge":
         return _visits(*args, check)
     if mode == "scan":

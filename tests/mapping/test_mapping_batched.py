@@ -4,6 +4,7 @@ batched == exact must hold bit for bit where the orderings cannot differ: batche
 no voxel, and occupancy-only maps where no voxel is both passed and hit inside one batch. Elsewhere the
 difference is reported by scripts/compare_orderings.py; here it is bounded structurally.
 """
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -40,6 +41,18 @@ def tables_equal(a, b, skip=()):
         x, y = a[name], b[name]
         same = (x == y) | (np.isnan(x) & np.isnan(y)) if x.dtype.kind == "f" else x == y
         assert same.all(), f"layer {name}: {np.count_nonzero(~same)} voxels differ"
+
+
+def tables_close(a, b):
+    """Equal voxels and integer layers; float layers within float32 rounding of a different summation order
+    (the misses of several rays are added in another order when the ops are laid out differently)."""
+    assert np.array_equal(a["key"], b["key"])
+    for name in LAYER_SPEC:
+        x, y = a[name], b[name]
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6, err_msg=name)
+        else:
+            assert np.array_equal(x, y), name
 
 
 def test_batched_equals_exact_for_batches_of_one_ray():
@@ -125,19 +138,48 @@ def test_block_capacity_growth_gives_identical_maps():
     _same_maps(ample, small)
 
 
-def test_walk_overflow_is_redone(monkeypatch):
+def _grouped_plan(self, ch, b0, b1):
+    """The batch's misses as one-row-per-ray ops (the fallback layout) instead of segment rows."""
+    rows = np.arange(b0, b1)
+    vrows = rows[ch.valid[rows]]
+    return self.plan_grouped(ch, vrows, b0) + [("hit", rows, 0, b0)]
+
+
+def test_grouped_layout_equals_segment_rows(monkeypatch):
+    # the fallback layout (one row per ray, other op order) gives the same map up to summation order
     rays = scene_rays(20, seed=4)
     ref = integrate(new_map(P_NDT), rays, "batched")
-    orig = api._Driver.plan_batch
+    monkeypatch.setattr(api._Driver, "plan_batch", _grouped_plan)
+    got = integrate(new_map(P_NDT), rays, "batched")
+    tables_close(voxel_table(ref), voxel_table(got))
+
+
+def test_walk_overflow_is_redone(monkeypatch):
+    rays = scene_rays(20, seed=4)
+    monkeypatch.setattr(api._Driver, "plan_batch", _grouped_plan)
+    ref = integrate(new_map(P_NDT), rays, "batched")
 
     def short_plan(self, ch, b0, b1):       # pretend every ray fits in half its step bucket
         return [op[:2] + (max(api.MIN_STEPS, op[2] // 2),) + op[3:] if op[0] == "miss" else op
-                for op in orig(self, ch, b0, b1)]
+                for op in _grouped_plan(self, ch, b0, b1)]
 
     monkeypatch.setattr(api._Driver, "plan_batch", short_plan)
     got = integrate(new_map(P_NDT), rays, "batched")
     assert got.stats.redos > 0
     _same_maps(ref, got)
+
+
+def test_rays_outside_the_order_free_envelope_take_the_ordered_walk(monkeypatch):
+    from ftjax.mapping import visits
+
+    rays = scene_rays(20, seed=4)
+    ref = integrate(new_map(P_NDT), rays, "batched")
+    monkeypatch.setattr(visits, "merge_envelope_ok", lambda t0, *a: jnp.zeros(t0.shape[0], bool))
+    # 4^3 storage blocks (the same voxel values) make a parameter set no other test uses, so the jitted ops are
+    # traced again, with the patched envelope
+    got = integrate(new_map(MapParams(block_dim=4)), rays, "batched")
+    assert got.stats.redos > 0          # every segment op reported NEEDS_ORDERED and was redone grouped
+    tables_close(voxel_table(ref), voxel_table(got))
 
 
 @pytest.mark.heavy
