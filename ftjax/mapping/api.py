@@ -43,6 +43,7 @@ BLOCK_WALK_BUDGET = 1 << 19   # max N*M block-walk slots of one call
 SEG_SLOTS = 32               # visit slots of one segment row (see plan_segments)
 SEG_ROW_QUANTUM = 2048       # segment rows of an op are padded to a multiple of this (few compiled shapes)
 SEG_MAX_ROWS = 1 << 16       # segment rows of one op (bounds device temporaries)
+BLOCK_SEG_SLOTS = 16         # block-walk slots of one segment row (rays pass ~15 blocks)
 VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
 MIN_STEPS = 16
 MIN_ROWS = 256
@@ -176,11 +177,43 @@ class _Driver:
         idx = np.nonzero(ch.valid)[0]
         bks, bke = ch.ks[idx] >> shift, ch.ke[idx] >> shift
         extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
+        res_b = p.resolution * int(p.block_dim)
+        if self.dense is not None:
+            t = self._mark_segmented(ch, idx, bks, bke, res_b)
+            if t is None:   # outside the order-free envelope (never seen in practice): one row per ray
+                t = self._walk_blocks(ch, idx, bks, bke, res_b, None)
+            t[self.dense.cells(extra)] = True
+            return pack_block_coords(self.dense.coords(np.flatnonzero(t)))
+        walked = self._walk_blocks(ch, idx, bks, bke, res_b, [])
+        return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
+
+    def _mark_segmented(self, ch, idx, bks, bke, res_b):
+        """Dense-box block marks from segment rows of BLOCK_SEG_SLOTS; None if a call asks for a redo."""
+        nseg = -(-(np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1) // BLOCK_SEG_SLOTS)
+        row = np.repeat(np.arange(len(idx)), nseg)
+        j0 = ((np.arange(len(row)) - np.repeat(np.cumsum(nseg) - nseg, nseg)) * BLOCK_SEG_SLOTS).astype(np.int32)
+        touched = np.zeros(self.dense.grid.shape[0], bool)
+        redos = []
+        for s0 in range(0, len(row), SEG_MAX_ROWS):
+            r, j = row[s0:s0 + SEG_MAX_ROWS], j0[s0:s0 + SEG_MAX_ROWS]
+            pad = _padder(-(-len(r) // SEG_ROW_QUANTUM) * SEG_ROW_QUANTUM)
+            _count_compile(self.acc, "mark_blocks", len(pad(r)), BLOCK_SEG_SLOTS, touched.shape[0])
+            touched, redo = B.mark_blocks(
+                touched, pad(ch.start[idx[r]]), pad(ch.end[idx[r]]), pad(bks[r]), pad(bke[r]),
+                pad(np.ones(len(r), bool), False), pad(j), self.dense.bmin, self.dense.gdims, res_b,
+                BLOCK_SEG_SLOTS, self.p.region_dim)
+            redos.append(redo)
+        if np.any(jax.device_get(redos)):
+            return None
+        return np.array(touched)
+
+    def _walk_blocks(self, ch, idx, bks, bke, res_b, walked):
+        """Block walk with one row per ray in power-of-two slot buckets (the ordered walk as fallback): marks
+        the dense box (walked None; returns the bool grid) or collects packed keys (returns the list)."""
+        p = self.p
         bsteps = np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1
         bucket = np.maximum(4, 1 << np.ceil(np.log2(np.maximum(bsteps, 1))).astype(np.int64))
-        res_b = p.resolution * int(p.block_dim)
-        touched = None if self.dense is None else np.zeros(self.dense.grid.shape[0], bool)
-        walked = []
+        touched = np.zeros(self.dense.grid.shape[0], bool) if walked is None else None
         for mb in np.unique(bucket):
             g = idx[bucket == mb]
             gb = np.nonzero(bucket == mb)[0]
@@ -190,20 +223,16 @@ class _Driver:
                 pad = _padder(next_pow2(len(rows), 1024))
                 args = (pad(ch.start[rows]), pad(ch.end[rows]), pad(bks[brows]), pad(bke[brows]),
                         pad(np.ones(len(rows), bool), False))
-                if touched is not None:
+                if walked is None:
                     _count_compile(self.acc, "mark_blocks", len(args[0]), int(mb), touched.shape[0])
-                    touched, over = B.mark_blocks(touched, *args, np.zeros((1, 3), np.int32), np.zeros(1, bool),
-                                                  self.dense.bmin, self.dense.gdims, res_b, int(mb), p.region_dim)
+                    touched, _ = B.mark_blocks(touched, *args, None, self.dense.bmin, self.dense.gdims, res_b,
+                                               int(mb), p.region_dim)
                 else:
                     _count_compile(self.acc, "block_walk", len(args[0]), int(mb))
                     keys, valid, _ = B.block_walk(*args, res_b, int(mb), p.region_dim)
                     keys, valid = np.asarray(keys), np.asarray(valid)
                     walked.append(pack_block_coords(keys[valid]))
-        if touched is not None:
-            t = np.array(touched)
-            t[self.dense.cells(extra)] = True
-            return pack_block_coords(self.dense.coords(np.flatnonzero(t)))
-        return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
+        return np.array(touched) if walked is None else walked
 
     def ensure_blocks(self, packed: np.ndarray) -> None:
         """Allocate the blocks in `packed` (unique int64) that are missing, growing capacity as needed, and

@@ -387,21 +387,26 @@ def block_walk(start, end, bkey_start, bkey_end, ray_valid, resolution: float, m
 
 
 @partial(jax.jit, static_argnames=("resolution", "max_steps", "region_dim"), donate_argnames=("touched",))
-def mark_blocks(touched, start, end, bkey_start, bkey_end, ray_valid, extra_bkeys, extra_valid, bmin, gdims,
+def mark_blocks(touched, start, end, bkey_start, bkey_end, ray_valid, slot_offset, bmin, gdims,
                 resolution: float, max_steps: int, region_dim: int):
     """Mark, in a DenseGrid-shaped bool array, the cells of every block the rays pass (walked at block
-    resolution) and of extra blocks (sample and secondary-sample blocks).
+    resolution).
 
     touched: [G] bool (donated); start, end: [N, 3] float64; bkey_start, bkey_end: [N, 3] int32 block keys;
-    ray_valid: [N] bool; extra_bkeys: [X, 3] int32; extra_valid: [X] bool; bmin, gdims: the box ([3] int32).
-    Returns (touched, overflow [] bool: a ray needed more than max_steps block slots)."""
+    ray_valid: [N] bool; slot_offset: None (one row per ray) or [N] int32 segment-row offsets (see
+    `visits.walk_visits_impl`); bmin, gdims: the box ([3] int32).
+    Returns (touched, redo [] bool: segment rows outside the order-free envelope, or a ray with more than
+    max_steps block slots; the host then walks the chunk unsegmented)."""
     G = touched.shape[0]
-    w = _walk_blocks(start, end, bkey_start, bkey_end, ray_valid, resolution, max_steps, region_dim)
-    cell, _ = dense_cells(w.keys, bmin, gdims, G)
-    ecell, _ = dense_cells(extra_bkeys, bmin, gdims, G)
-    touched = touched.at[jnp.where(w.valid, cell, G)].set(True, mode="drop")
-    touched = touched.at[jnp.where(extra_valid, ecell, G)].set(True, mode="drop")
-    return touched, jnp.any(w.overflow)
+
+    def cells(w):
+        c, _ = dense_cells(w.keys, bmin, gdims, G)
+        return jnp.where(w.valid, c, G)
+
+    c, _, overflow, _, ok = walk_visits_impl(start, end, bkey_start, bkey_end, resolution, max_steps, False,
+                                             False, ray_valid, region_dim, reduce=cells, slot_offset=slot_offset)
+    redo = jnp.any(overflow) | (~ok if slot_offset is not None else False)
+    return touched.at[c].set(True, mode="drop"), redo
 
 
 @partial(jax.jit, static_argnames=("params", "max_steps"))
