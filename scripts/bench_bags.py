@@ -95,9 +95,11 @@ def bench_bag_to_rays(repeat: int) -> dict:
 def _map_pass(path: Path, params) -> dict:
     from ftjax.mapping import integrate, new_map
 
+    from ftjax.commands.map import DEFAULT_BLOCK_CAPACITY
+
     src = BagSource(path)
     t0 = time.perf_counter()
-    m = new_map(params)
+    m = new_map(params, DEFAULT_BLOCK_CAPACITY)   # as `ftjax map` starts a drive's map
     tmin, tmax, n = np.inf, -np.inf, 0
     t_rays = 0.0
     t_prev = time.perf_counter()

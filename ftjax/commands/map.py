@@ -27,6 +27,9 @@ from ftjax.commands.map_rays import add_map_options, check_output, map_params, v
 from ftjax.errors import InputError
 
 DEFAULT_CHUNK = 1 << 16
+# A drive's map starts with room for 4096 blocks of 8^3 voxels (2M voxels, ~130 MB): each capacity doubling
+# recompiles the update ops, and the first minutes of a drive would otherwise double it a dozen times.
+DEFAULT_BLOCK_CAPACITY = 4096
 
 
 def _is_bag(path: str) -> bool:
@@ -107,7 +110,9 @@ def _run(args: argparse.Namespace) -> int:
     # the bag source shows its own bar over clouds; for a PLY the bar counts points
     bar = tqdm(total=len(src), unit="pt", disable=args.no_progress or is_bag, desc="map", file=sys.stderr,
                dynamic_ncols=True, leave=False) if not is_bag else None
-    m = new_map(params)
+    if args.block_capacity < 1:
+        raise InputError(f"--block-capacity must be at least 1, got {args.block_capacity}")
+    m = new_map(params, args.block_capacity)
     n_rays = 0
     t_map = time.perf_counter()
     try:
@@ -173,6 +178,9 @@ def register(subparsers) -> None:
                         "rejected and counted (default 0)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, metavar="N",
                    help="rays read and integrated at a time (bounds memory; default 65536)")
+    p.add_argument("--block-capacity", type=int, default=DEFAULT_BLOCK_CAPACITY, metavar="N",
+                   help="initial map capacity in storage blocks (it doubles when exceeded, recompiling the "
+                        f"update; default {DEFAULT_BLOCK_CAPACITY})")
     p.add_argument("-v", "--verbose", action="store_true", help="describe the input before mapping")
     add_map_options(p)
     p.set_defaults(func=_run)

@@ -2,19 +2,22 @@
 
 Per chunk of rays (host, vectorised numpy around a few jitted calls):
   1. filter the rays (`filters.filter_rays`, jitted) and key their endpoints (`keys.point_to_key_np`);
-  2. find the blocks the walks can touch by walking every ray at *block* resolution (`batched.block_walk`),
+  2. find the blocks the walks can touch by walking every ray at *block* resolution (`batched.mark_blocks`),
      plus the sample and secondary-sample blocks; allocate the missing ones (doubling the block capacity when
-     needed, logged and counted) and build the chunk's compressed `LookupGrid`;
-  3. per batch, dispatch the device ops of the ordering (`batched`: one `miss_op` per walk-length group and
-     one `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word;
+     needed, logged and counted) and build the chunk's lookup: a dense box of block slots (`DenseGrid`, one
+     gather per visit) or, for rays kilometres apart, the compressed `LookupGrid`;
+  3. per batch, dispatch the device ops of the ordering (`batched`: `miss_op` on segment rows, then one
+     `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word;
   4. read the error words once per chunk. If op i failed (a visit in a block the block walk did not predict,
-     which only happens where the two walks disagree at a block corner, or a walk overflow), ops < i are
-     applied and ops >= i changed nothing: allocate what is missing (or enlarge the step bucket) and redo from
-     op i. Nothing is ever dropped silently.
+     which only happens where the two walks disagree at a block corner; a walk or NDT-slot overflow; rays
+     outside the order-free walk's envelope), ops < i are applied and ops >= i changed nothing: allocate what
+     is missing (or enlarge the capacity, or re-plan the rays) and redo from op i. Nothing is ever dropped
+     silently.
 
-Walk lengths are known on the host (`walk_steps_needed_np`), so rays are grouped into power-of-two step
-buckets (M) and each miss op gets a static [N, M] shape with N from a small set of buckets; the number of
-distinct shapes compiled is counted in MapStats.compiles and logged.
+Walk lengths are known on the host (`visits.visit_slots_needed_np`), so each ray gets exactly the segment
+rows it needs (`plan_segments`: rows of SEG_SLOTS slots, row counts padded to one of SEG_ROW_BUCKETS). The fallback
+layout (`plan_grouped`) groups rays into power-of-two step buckets. The number of distinct shapes compiled is
+counted in MapStats.compiles and logged.
 """
 from __future__ import annotations
 
@@ -41,8 +44,10 @@ DEFAULT_BATCH = {"batched": 4096, "exact": 4096}
 CHUNK_RAYS = 1 << 15          # rays filtered / block-walked / allocated together
 BLOCK_WALK_BUDGET = 1 << 19   # max N*M block-walk slots of one call
 SEG_SLOTS = 32               # visit slots of one segment row (see plan_segments)
-SEG_ROW_QUANTUM = 2048       # segment rows of an op are padded to a multiple of this (few compiled shapes)
-SEG_MAX_ROWS = 1 << 16       # segment rows of one op (bounds device temporaries)
+# segment rows of an op are padded to one of these (few compiled shapes, at most 1/3 padding); a batch with
+# more rows than the largest takes several ops
+SEG_ROW_BUCKETS = (2048, 4096, 6144, 8192, 12288, 16384)
+SEG_MAX_ROWS = SEG_ROW_BUCKETS[-1]
 BLOCK_SEG_SLOTS = 16         # block-walk slots of one segment row (rays pass ~15 blocks)
 VISIT_BUDGET = 1 << 18        # max N*M visit slots of one miss op (bounds device temporaries)
 MIN_STEPS = 16
@@ -196,7 +201,7 @@ class _Driver:
         redos = []
         for s0 in range(0, len(row), SEG_MAX_ROWS):
             r, j = row[s0:s0 + SEG_MAX_ROWS], j0[s0:s0 + SEG_MAX_ROWS]
-            pad = _padder(-(-len(r) // SEG_ROW_QUANTUM) * SEG_ROW_QUANTUM)
+            pad = _padder(_seg_rows(len(r)))
             _count_compile(self.acc, "mark_blocks", len(pad(r)), BLOCK_SEG_SLOTS, touched.shape[0])
             touched, redo = B.mark_blocks(
                 touched, pad(ch.start[idx[r]]), pad(ch.end[idx[r]]), pad(bks[r]), pad(bke[r]),
@@ -318,7 +323,7 @@ class _Driver:
         if kind in ("miss", "seg"):
             seg = kind == "seg"
             if seg:
-                n = -(-len(rows) // SEG_ROW_QUANTUM) * SEG_ROW_QUANTUM
+                n = _seg_rows(len(rows))
                 j0 = _padder(n)(op[4])
                 pos = np.where(op[4] == 0, rows - op[3], entry.shape[0])
             else:
@@ -392,6 +397,11 @@ class _Driver:
             self.ensure_blocks(packed)
             return [op]
         raise CapacityError(f"mapping update failed with error bits {B.MapError(bits)!r}")
+
+
+def _seg_rows(n: int) -> int:
+    """The row bucket of an op with n segment rows (n <= SEG_MAX_ROWS)."""
+    return next(b for b in SEG_ROW_BUCKETS if b >= n)
 
 
 def _padder(n: int):

@@ -2,13 +2,16 @@
 
 A batch is applied by a few jitted device ops that the host driver (`api.py`) chains:
 
-1. `miss_op` once per walk-length group of the batch's rays (static [N, M] shapes from buckets). It walks the
-   rays (`walk.walk_rays`), maps every visit to a layer row through the batch's `LookupGrid`, and applies the
-   misses against the pre-batch state, fully parallel: `occ = max(vmin, (occ == inf ? 0 : occ) + Σ δ)` with
-   δ from `rules.miss_increment`, `miss += Σ is_miss`, `trav += Σ chord`. Misses never change S, μ or n, so
-   running the groups one after another is the same as one fused miss phase. The scatter-add starts from the
-   stored value and adds the increments in ray order, so a voxel that is only missed in a batch gets exactly
-   the sequential (OHM CPU) value.
+1. `miss_op` once per batch (more for very long rays). Its rows are *segments*: each ray's visit slots, in
+   the order-free layout of `visits.walk_visits_impl`, cut into rows of a few tens of slots, so one static
+   shape serves every ray length with little padding. Each slot is walked, mapped to a layer row through the
+   chunk's lookup (`blocks.DenseGrid` or `LookupGrid`), and the misses are applied against the pre-batch
+   state, fully parallel: `occ = max(vmin, (occ == inf ? 0 : occ) + Σ δ)` with δ from
+   `rules.miss_increment`, `miss += Σ is_miss`, `trav += Σ chord`. Misses never change S, μ or n, so several
+   miss ops of a batch are the same as one fused miss phase. The scatter-add starts from the stored value and
+   adds the increments in ray order, so a voxel that is only missed in a batch gets exactly the sequential
+   (OHM CPU) value. A batch outside the order-free walk's envelope (never seen on real rays) is redone with
+   one row per ray in power-of-two slot buckets, where the ordered walk is the fallback.
 2. `hit_op` once per batch: the batch's samples sorted by sample voxel (stable, so ray order within a voxel).
    Every sample's *prior* state (mean, covariance, intensity statistics, count) is computed in closed form from
    segmented exclusive prefix sums in voxel-local float64 coordinates:

@@ -14,7 +14,8 @@ axis), so its voxel key is K0 + sign * counts. Its exit range is the next crossi
 min_b T_b(count_b) over the axes not yet at K1, or the ray length once the counts reach D. Every value is
 computed with the same rounded operations as `walk.walk_rays`, so the visit set is bit-identical to the
 ordered walk's; only the slot order differs (tests/mapping/test_mapping_visits.py). There is no per-ray table
-to fill (the ordered merge walk scatters every event to its rank), which makes this ~2-3x cheaper.
+to fill (the ordered merge walk scatters every event to its rank), and any slot range of a ray can be computed
+on its own, which is what lets the miss phase cut rays into short segment rows.
 
 The slot of the end voxel K1 (the event with every count at D) is invalid for exclude_end rays, so valid slots
 are not a prefix. A ray needs E + 1 - exclude_start slots (E = |K1 - K0|_1), one more than its visit count when
@@ -54,8 +55,7 @@ def _pick(v, a):
     return jnp.where(a == 0, v[:, 0:1], jnp.where(a == 1, v[:, 1:2], v[:, 2:3]))
 
 
-def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim, check,
-            barrier=True, j0=None):
+def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_valid, region_dim, check, j0=None):
     length, has_len, t0, dt, sd = _geometry(start, end, k0, resolution, region_dim)
     n = start.shape[0]
     delta = k1 - k0
@@ -112,10 +112,6 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
             sure = ok if sure is None else sure & ok
     at_end = (cnt[0] == D0) & (cnt[1] == D[:, 1:2]) & (cnt[2] == D[:, 2:3])
     exit_ = jnp.where(at_end, length[:, None], _tie_min(*nxt))
-    if barrier:
-        # materialise the per-slot results once: XLA would otherwise fuse the whole count computation into each
-        # of the four outputs (keys, enter, exit, valid) and run it four times
-        cnt, exit_, tau, at_end = lax.optimization_barrier((cnt, exit_, tau, at_end))
     steps = jnp.stack(cnt, axis=-1)
     keys = k0[:, None, :] + sd[:, None, :] * steps
     enter = tau
@@ -183,19 +179,19 @@ def walk_visits_impl(start, end, key_start, key_end, resolution: float, max_step
     args = (s, e, k0, k1, resolution, max_steps, exs, exe, rv, region_dim)
     if slot_offset is not None:
         j0 = jnp.asarray(slot_offset, jnp.int32)
-        w, end_enter, ok = _visits(*args, False, barrier=False, j0=j0)
+        w, end_enter, ok = _visits(*args, False, j0=j0)
         # reduce's output goes through a cond so that XLA materialises it once: otherwise the whole walk would be
         # fused into each of its consumers (an optimization_barrier does not survive XLA CPU's pipeline)
-        out = lax.cond(ok, lambda: reduce(_visits(*args, False, barrier=False, j0=j0)[0]),
+        out = lax.cond(ok, lambda: reduce(_visits(*args, False, j0=j0)[0]),
                        lambda: jax.tree.map(jnp.zeros_like, reduce(w)))
         return out, w.n_visits, w.overflow, end_enter, ok
     if reduce is not None:
         # only the per-ray envelope test of this call is live (XLA drops its per-slot part); the slots are
         # computed inside the branch, so that they fuse with `reduce` into one loop
-        ok = _visits(*args, False, barrier=False)[2]
+        ok = _visits(*args, False)[2]
 
         def fast():
-            w, end_enter, _ = _visits(*args, False, barrier=False)
+            w, end_enter, _ = _visits(*args, False)
             return reduce(w), w.n_visits, w.overflow, end_enter
 
         def ordered():
