@@ -2,15 +2,14 @@
 
 import jax
 import numpy as np
-from hypothesis import given, settings, strategies as st
-from hypothesis.extra import numpy as hnp
+from hypothesis import given, settings
 
 from ftjax.mapping.keys import point_to_key_np
 from ftjax.mapping.params import MapParams
 from ftjax.mapping.visits import visit_slots_needed_np, walk_visits
 from ftjax.mapping.walk import walk_rays_scan
 
-from test_mapping_walk import N_EQ, _flags, _pad, _random_rays, _tie_rays
+from test_mapping_walk import RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays
 
 P = MapParams()
 RES = P.resolution
@@ -25,13 +24,7 @@ def _visit_rows(keys, enter, exit_, valid):
 
 
 def _check(s, e, exs=None, exe=None, rv=None, m=M, expect_fast=True, what=""):
-    n = N_EQ
-    s, e = _pad(s, n), _pad(e, n)
-    exs = np.zeros(n, bool) if exs is None else _pad(exs, n)
-    exe = np.zeros(n, bool) if exe is None else _pad(exe, n)
-    rv = np.ones(n, bool) if rv is None else _pad(rv, n)
-    ks, _ = point_to_key_np(s, P)
-    ke, _ = point_to_key_np(e, P)
+    s, e, exs, exe, rv, ks, ke = padded_case(s, e, exs, exe, rv)
     ref = jax.tree.map(np.asarray, walk_rays_scan(s, e, ks, ke, RES, m, exs, exe, rv))
     results = {}
     for mode in ("merge", "scan", "auto"):
@@ -96,19 +89,8 @@ def test_visits_overflow_falls_back_and_flags():
     _check(s, e, exs, exe, rv, m=8, expect_fast=False, what="overflow")
 
 
-_far = st.floats(-1100.0, 1100.0, allow_nan=False, width=64)
-
-
 @settings(max_examples=8, deadline=None)
-@given(start=hnp.arrays(np.float64, (N_EQ, 3), elements=_far),
-       delta=hnp.arrays(np.float64, (N_EQ, 3), elements=st.floats(-1.8, 1.8, allow_nan=False)),
-       snap=hnp.arrays(np.int8, (N_EQ,), elements=st.integers(0, 3)),
-       exs=hnp.arrays(np.bool_, (N_EQ,)), exe=hnp.arrays(np.bool_, (N_EQ,)))
+@given(**RAY_PROPERTY_ARGS)
 def test_visits_equal_scan_property(start, delta, snap, exs, exe):
-    start = np.where((snap == 1)[:, None], np.round(start / RES) * RES, start)
-    centre = (np.floor(start / RES) + 0.5) * RES
-    diag = np.sign(delta) * np.abs(delta).max(axis=1, keepdims=True)
-    start = np.where((snap == 2)[:, None], centre, start)
-    delta = np.where((snap == 2)[:, None], diag, delta)
-    delta = np.where((snap == 3)[:, None], np.round(delta, 1), delta)
-    _check(start, start + delta, exs=exs, exe=exe, what="property")
+    start, end = snapped_rays(start, delta, snap)
+    _check(start, end, exs=exs, exe=exe, what="property")

@@ -2,7 +2,6 @@
 
 import jax
 import numpy as np
-import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -187,15 +186,20 @@ def _pad(x, n):
     return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)])
 
 
-def _compare_all(s, e, exs=None, exe=None, rv=None, M=M_EQ, expect_fast=True, what=""):
-    """walk_rays (merge), the merge placement with its bracket check, and the scan fallback vs walk_rays_scan."""
+def padded_case(s, e, exs=None, exe=None, rv=None):
+    """N_EQ rays (padded by repeating the last) with their flags (defaults: no exclusions, all valid) and keys.
+    Returns (s, e, exs, exe, rv, ks, ke)."""
     n = N_EQ
     s, e = _pad(s, n), _pad(e, n)
     exs = np.zeros(n, bool) if exs is None else _pad(exs, n)
     exe = np.zeros(n, bool) if exe is None else _pad(exe, n)
     rv = np.ones(n, bool) if rv is None else _pad(rv, n)
-    ks, _ = point_to_key_np(s, P)
-    ke, _ = point_to_key_np(e, P)
+    return s, e, exs, exe, rv, point_to_key_np(s, P)[0], point_to_key_np(e, P)[0]
+
+
+def _compare_all(s, e, exs=None, exe=None, rv=None, M=M_EQ, expect_fast=True, what=""):
+    """walk_rays (merge), the merge placement with its bracket check, and the scan fallback vs walk_rays_scan."""
+    s, e, exs, exe, rv, ks, ke = padded_case(s, e, exs, exe, rv)
     ref = walk_rays_scan(s, e, ks, ke, RES, M, exs, exe, rv)
     _assert_walks_identical(ref, walk_rays(s, e, ks, ke, RES, M, exs, exe, rv), what + " walk_rays")
     merged, ok = walk_rays_merge(s, e, ks, ke, RES, M, exs, exe, rv, check=True, mode="merge")
@@ -273,22 +277,30 @@ def test_merge_overflow_takes_the_fallback_and_keeps_the_prefix():
 
 
 _far = st.floats(-1100.0, 1100.0, allow_nan=False, width=64)
+# hypothesis arguments of the walk property tests (here and in test_mapping_visits.py)
+RAY_PROPERTY_ARGS = dict(start=hnp.arrays(np.float64, (N_EQ, 3), elements=_far),
+                         delta=hnp.arrays(np.float64, (N_EQ, 3), elements=st.floats(-1.8, 1.8, allow_nan=False)),
+                         snap=hnp.arrays(np.int8, (N_EQ,), elements=st.integers(0, 3)),
+                         exs=hnp.arrays(np.bool_, (N_EQ,)), exe=hnp.arrays(np.bool_, (N_EQ,)))
 
 
-@settings(max_examples=10, deadline=None)
-@given(start=hnp.arrays(np.float64, (N_EQ, 3), elements=_far),
-       delta=hnp.arrays(np.float64, (N_EQ, 3), elements=st.floats(-1.8, 1.8, allow_nan=False)),
-       snap=hnp.arrays(np.int8, (N_EQ,), elements=st.integers(0, 3)),
-       exs=hnp.arrays(np.bool_, (N_EQ,)), exe=hnp.arrays(np.bool_, (N_EQ,)))
-def test_merge_equals_scan_property(start, delta, snap, exs, exe):
-    # snap 1: start on a voxel face grid, 2: start at a centre with a 45-degree diagonal, 3: integer-ish delta
+def snapped_rays(start, delta, snap):
+    """snap 1: start on a voxel face grid, 2: start at a centre with a 45-degree diagonal, 3: integer-ish delta.
+    Returns (start, end)."""
     start = np.where((snap == 1)[:, None], np.round(start / RES) * RES, start)
     centre = (np.floor(start / RES) + 0.5) * RES
     diag = np.sign(delta) * np.abs(delta).max(axis=1, keepdims=True)
     start = np.where((snap == 2)[:, None], centre, start)
     delta = np.where((snap == 2)[:, None], diag, delta)
     delta = np.where((snap == 3)[:, None], np.round(delta, 1), delta)
-    _compare_all(start, start + delta, exs=exs, exe=exe, what="property")
+    return start, start + delta
+
+
+@settings(max_examples=10, deadline=None)
+@given(**RAY_PROPERTY_ARGS)
+def test_merge_equals_scan_property(start, delta, snap, exs, exe):
+    start, end = snapped_rays(start, delta, snap)
+    _compare_all(start, end, exs=exs, exe=exe, what="property")
 
 
 # ---------------------------------------------------------------------------------------------------------
