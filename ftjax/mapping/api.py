@@ -400,8 +400,12 @@ class _Driver:
 
 
 def _seg_rows(n: int) -> int:
-    """The row bucket of an op with n segment rows (n <= SEG_MAX_ROWS)."""
-    return next(b for b in SEG_ROW_BUCKETS if b >= n)
+    """The row bucket of an op with n segment rows (beyond SEG_MAX_ROWS, which only one ray longer than
+    SEG_MAX_ROWS * SEG_SLOTS voxels can need, a multiple of it)."""
+    for b in SEG_ROW_BUCKETS:
+        if b >= n:
+            return b
+    return -(-n // SEG_MAX_ROWS) * SEG_MAX_ROWS
 
 
 def _padder(n: int):

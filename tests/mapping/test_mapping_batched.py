@@ -222,3 +222,27 @@ def test_far_apart_rays_unbounded_and_memory_follows_volume():
     assert {tuple(k) for k in want} == {tuple(k) for k in hit_keys}
     assert m.num_blocks <= 8
     assert t["key"][:, 0].min() < -9000 and t["key"][:, 0].max() > 9000
+
+
+def test_segment_plan_covers_every_slot_once_and_splits_at_ray_boundaries(monkeypatch):
+    monkeypatch.setattr(api, "SEG_MAX_ROWS", 64)          # small ops, so that batches split
+    rng = np.random.default_rng(12)
+
+    class Ch:                                              # the only chunk field plan_segments reads
+        slots = rng.integers(1, 300, 500)
+        slots[7] = 64 * api.SEG_SLOTS * 3                  # one ray longer than an op: an op of its own
+
+    vrows = np.union1d(rng.choice(500, 400, replace=False), [7])
+    ops = api._Driver.plan_segments(None, Ch, vrows, b0=0)
+    assert any(len(op[1]) > 64 for op in ops) and len(ops) > 10
+    seen = {}
+    for kind, row_ray, width, b0, j0 in ops:
+        assert kind == "seg" and width == api.SEG_SLOTS
+        assert len(row_ray) <= 64 or len(np.unique(row_ray)) == 1
+        for r in np.unique(row_ray):
+            assert r not in seen, "a ray split across two ops"
+            seen[r] = np.sort(j0[row_ray == r])
+    assert sorted(seen) == list(vrows)
+    for r, offs in seen.items():
+        want = np.arange(0, Ch.slots[r], api.SEG_SLOTS)   # rows start every SEG_SLOTS and cover every slot
+        assert np.array_equal(offs, want)
