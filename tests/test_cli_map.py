@@ -191,6 +191,8 @@ def test_map_bad_inputs(tmp_path, capsys):
     trunc.write_bytes(ply.read_bytes()[:-10])
     assert "truncated" in _run_err(["map", str(trunc), str(traj), "--out", str(out)], capsys)
     assert "are for bags" in _run_err(["map", str(ply), str(traj), "--out", str(out), "--topic", "/x"], capsys)
+    assert "--block-capacity must be at least 1" in _run_err(["map", str(ply), str(traj), "--out", str(out),
+                                                              "--block-capacity", "0"], capsys)
     assert "no such file" in _run_err(["map", str(tmp_path / "nope.ply"), str(traj), "--out", str(out)], capsys)
     assert not out.exists()
 
