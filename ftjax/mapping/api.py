@@ -56,6 +56,9 @@ MIN_VISITS = 1 << 14          # a miss op has at least max(8, MIN_VISITS // M) r
 MIN_NDT_SLOTS = 256
 NDT_FRACTION = 32             # miss op: room for 1/32 of the slots needing the NDT likelihood (forest rays: <1%;
                               # on overflow the driver redoes the op with 8x the room and keeps it)
+# the room each parameter set needed so far in this process: a streamed drive calls integrate once per chunk of
+# rays, and relearning the room (a redo, and a compile of the new shape) on every call would cost seconds
+_NDT_FRACTION_LEARNT: dict = {}
 
 _SEEN_SIGNATURES: set = set()
 
@@ -157,7 +160,7 @@ class _Driver:
         self.grid = None
         self.grid_sig = ()
         self.block_coords = None
-        self.ndt_fraction = NDT_FRACTION
+        self.ndt_fraction = _NDT_FRACTION_LEARNT.get(self.p, NDT_FRACTION)
         self.dense = None
         self.chunk_keys = np.zeros(0, np.int64)
 
@@ -372,7 +375,7 @@ class _Driver:
         if bits & B.MapError.NDT_OVERFLOW:
             new = max(1, self.ndt_fraction // 8)
             log.info("NDT visit capacity 1/%d of the slots overflowed; redoing with 1/%d", self.ndt_fraction, new)
-            self.ndt_fraction = new
+            self.ndt_fraction = _NDT_FRACTION_LEARNT[p] = new
             return [op]
         if bits & B.MapError.WALK_OVERFLOW:
             log.warning("walk overflow with max_steps=%d; redoing with %d", ms, 2 * ms)

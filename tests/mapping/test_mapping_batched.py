@@ -188,6 +188,7 @@ def test_ndt_visit_overflow_is_redone(monkeypatch):
     ref = integrate(new_map(P_NDT), rays, "batched", batch_size=400)
     assert ref.stats.redos == 0
     monkeypatch.setattr(api, "NDT_FRACTION", 1 << 30)   # room for only MIN_NDT_SLOTS NDT visits per op
+    monkeypatch.setattr(api, "_NDT_FRACTION_LEARNT", {})  # nothing learnt from earlier tests
     monkeypatch.setattr(api, "MIN_NDT_SLOTS", 8)
     got = integrate(new_map(P_NDT), rays, "batched", batch_size=400)
     assert got.stats.redos > 0
