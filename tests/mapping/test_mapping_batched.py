@@ -247,3 +247,15 @@ def test_segment_plan_covers_every_slot_once_and_splits_at_ray_boundaries(monkey
     for r, offs in seen.items():
         want = np.arange(0, Ch.slots[r], api.SEG_SLOTS)   # rows start every SEG_SLOTS and cover every slot
         assert np.array_equal(offs, want)
+
+
+def test_batched_compiles_a_few_shapes_once():
+    # a parameter set no other test uses, so every signature is new to this process
+    p = MapParams(block_dim=4, hit_prob=0.91)
+    rays = scene_rays(300, seed=9, spread=2.5)
+    first = integrate(new_map(p, block_capacity=4096), rays, "batched", batch_size=128)
+    # segment miss op + hit op + block marks, each in one shape for this scene
+    assert 1 <= first.stats.compiles <= 4, first.stats
+    again = integrate(new_map(p, block_capacity=4096), rays, "batched", batch_size=128)
+    assert again.stats.compiles == 0 and again.stats.batches == first.stats.batches
+    tables_equal(voxel_table(first), voxel_table(again))
