@@ -97,3 +97,32 @@ def test_new_map_grow_keeps_content():
 def test_new_map_rejects_non_power_of_two_blocks():
     with pytest.raises(ValueError, match="power of two"):
         new_map(MapParams(block_dim=12))
+
+
+def test_dense_grid_lookup_equals_the_compressed_grid_and_inverts():
+    from ftjax.mapping.batched import row_keys
+    from ftjax.mapping.blocks import DenseGrid
+
+    rng = np.random.default_rng(2)
+    bd = 8
+    blocks = np.unique(rng.integers(-40, -30, (80, 3)) * [1, -1, 1], axis=0)
+    slots = rng.permutation(len(blocks)).astype(np.int32)
+    slots[::5] = -1
+    dense = DenseGrid.box(blocks.min(axis=0), blocks.max(axis=0))
+    assert np.array_equal(dense.coords(dense.cells(blocks)), blocks)
+    dense.grid[dense.cells(blocks)] = slots
+    comp = build_lookup_grid(blocks, slots)
+    keys = blocks[rng.integers(0, len(blocks), 400)] * bd + rng.integers(0, bd, (400, 3))
+    keys = np.concatenate([keys, (blocks[:10] + [0, 30, 0]) * bd]).astype(np.int32)   # outside the box
+    C = 1 << 16
+    got = [np.asarray(a) for a in lookup_rows(jnp.asarray(keys), tuple(jnp.asarray(a) for a in
+                                                                        dense.device_args()), bd, C)]
+    want = [np.asarray(a) for a in lookup_rows(jnp.asarray(keys), tuple(jnp.asarray(a) for a in
+                                                                         comp.device_args()), bd, C)]
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    assert got[1].sum() > 200 and not got[1][-10:].any()
+    # rows map back to their keys (the miss op recovers NDT voxel keys this way)
+    coords = np.zeros((C // bd ** 3, 3), np.int32)
+    coords[slots[slots >= 0]] = blocks[slots >= 0]
+    back = np.asarray(row_keys(jnp.asarray(got[0][got[1]]), jnp.asarray(coords), bd))
+    assert np.array_equal(back, keys[got[1]])
