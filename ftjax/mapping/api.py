@@ -134,7 +134,8 @@ class _Chunk:
         self.n_outside = int((finite & ~self.valid).sum())
         self.n_clipped = int(self.clipped.sum())
         self.steps = np.where(self.valid, np.abs(self.ke.astype(np.int64) - self.ks).sum(axis=1) + 1, 0)
-        self.slots = np.where(self.valid, visit_slots_needed_np(self.ks, self.ke, params.exclude_origin), 0)
+        # order-free visit slots (`visits.visit_slots_needed_np`): one fewer when exclude-origin skips K0
+        self.slots = np.where(self.valid, np.maximum(self.steps - int(params.exclude_origin), 1), 0)
         # secondary samples: at the voxel of the original (unclipped) secondary point, range of the original ray
         sec = (rays.return_number > 0) & finite if params.secondary else np.zeros(n, bool)
         self.sec_key, vsec = point_to_key_np(np.where(finite[:, None], rays.samples, 0.0), params)
@@ -186,20 +187,19 @@ class _Driver:
         bks, bke = ch.ks[idx] >> shift, ch.ke[idx] >> shift
         extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
         res_b = p.resolution * int(p.block_dim)
+        bsteps = visit_slots_needed_np(bks, bke, False)
         if self.dense is not None:
-            t = self._mark_segmented(ch, idx, bks, bke, res_b)
+            t = self._mark_segmented(ch, idx, bks, bke, bsteps, res_b)
             if t is None:   # outside the order-free envelope (never seen in practice): one row per ray
-                t = self._walk_blocks(ch, idx, bks, bke, res_b, None)
+                t = self._walk_blocks(ch, idx, bks, bke, bsteps, res_b, None)
             t[self.dense.cells(extra)] = True
             return pack_block_coords(self.dense.coords(np.flatnonzero(t)))
-        walked = self._walk_blocks(ch, idx, bks, bke, res_b, [])
+        walked = self._walk_blocks(ch, idx, bks, bke, bsteps, res_b, [])
         return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
 
-    def _mark_segmented(self, ch, idx, bks, bke, res_b):
+    def _mark_segmented(self, ch, idx, bks, bke, bsteps, res_b):
         """Dense-box block marks from segment rows of BLOCK_SEG_SLOTS; None if a call asks for a redo."""
-        nseg = -(-(np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1) // BLOCK_SEG_SLOTS)
-        row = np.repeat(np.arange(len(idx)), nseg)
-        j0 = ((np.arange(len(row)) - np.repeat(np.cumsum(nseg) - nseg, nseg)) * BLOCK_SEG_SLOTS).astype(np.int32)
+        row, j0 = _segment_rows(bsteps, BLOCK_SEG_SLOTS)
         touched = np.zeros(self.dense.grid.shape[0], bool)
         redos = []
         for s0 in range(0, len(row), SEG_MAX_ROWS):
@@ -215,11 +215,10 @@ class _Driver:
             return None
         return np.array(touched)
 
-    def _walk_blocks(self, ch, idx, bks, bke, res_b, walked):
+    def _walk_blocks(self, ch, idx, bks, bke, bsteps, res_b, walked):
         """Block walk with one row per ray in power-of-two slot buckets (the ordered walk as fallback): marks
         the dense box (walked None; returns the bool grid) or collects packed keys (returns the list)."""
         p = self.p
-        bsteps = np.abs(bke.astype(np.int64) - bks).sum(axis=1) + 1
         bucket = np.maximum(4, 1 << np.ceil(np.log2(np.maximum(bsteps, 1))).astype(np.int64))
         touched = np.zeros(self.dense.grid.shape[0], bool) if walked is None else None
         for mb in np.unique(bucket):
@@ -257,11 +256,7 @@ class _Driver:
                 self.acc["block_growths"] = self.acc.get("block_growths", 0) + 1
             self.index = self.index.add(missing)
         if self.dense is not None:
-            coords = unpack_block_keys(packed)
-            r = coords.astype(np.int64) - self.dense.bmin
-            if np.any((r < 0) | (r >= self.dense.gdims)):
-                raise AssertionError("a block outside the chunk's key box: the box must contain every walk")
-            self.dense.grid[self.dense.cells(coords)] = self.index.lookup(packed)
+            self.dense.grid[self.dense.cells(unpack_block_keys(packed))] = self.index.lookup(packed)
             args = self.dense.device_args()
         else:
             self.chunk_keys = np.union1d(self.chunk_keys, packed)
@@ -297,11 +292,8 @@ class _Driver:
         while start < len(vrows):
             cum = np.cumsum(nseg[start:])
             stop = start + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
-            ns = nseg[start:stop]
-            row_ray = np.repeat(vrows[start:stop], ns)
-            first = np.cumsum(ns) - ns
-            j0 = ((np.arange(len(row_ray)) - np.repeat(first, ns)) * SEG_SLOTS).astype(np.int32)
-            ops.append(("seg", row_ray, SEG_SLOTS, b0, j0))
+            row, j0 = _segment_rows(ch.slots[vrows[start:stop]], SEG_SLOTS)
+            ops.append(("seg", vrows[start:stop][row], SEG_SLOTS, b0, j0))
             start = stop
         return ops
 
@@ -400,6 +392,15 @@ class _Driver:
             self.ensure_blocks(packed)
             return [op]
         raise CapacityError(f"mapping update failed with error bits {B.MapError(bits)!r}")
+
+
+def _segment_rows(slots: np.ndarray, width: int):
+    """Cut items of `slots` [K] slots each into rows of `width` slots. Returns (item [R] int64: the item of
+    each row, offset [R] int32: the row's first slot), rows in item order."""
+    nseg = -(-np.asarray(slots, np.int64) // width)
+    item = np.repeat(np.arange(len(nseg)), nseg)
+    offset = (np.arange(len(item)) - np.repeat(np.cumsum(nseg) - nseg, nseg)) * width
+    return item, offset.astype(np.int32)
 
 
 def _seg_rows(n: int) -> int:

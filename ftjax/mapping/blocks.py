@@ -219,6 +219,8 @@ class DenseGrid:
     def cells(self, block_coords: np.ndarray) -> np.ndarray:
         """[K, 3] block coords inside the box -> [K] int64 cell indices."""
         r = np.asarray(block_coords, np.int64) - self.bmin
+        if np.any((r < 0) | (r >= self.gdims)):
+            raise AssertionError("a block outside the chunk's key box: the box must contain every walk")
         gx, gy, _ = (int(v) for v in self.gdims)
         return (r[:, 2] * gy + r[:, 1]) * gx + r[:, 0]
 

@@ -43,6 +43,13 @@ def visit_slots_needed_np(key_start, key_end, exclude_start) -> np.ndarray:
     return np.maximum(d + 1 - np.asarray(exclude_start, np.int64), 1)
 
 
+def _slots_needed(k0, k1, exclude_start, ray_valid):
+    """[N] int32 device twin of `visit_slots_needed_np` (0 for invalid rays); also returns E = |K1 - K0|_1."""
+    E = jnp.abs(k1 - k0).sum(axis=-1, dtype=jnp.int32)
+    slots = jnp.where(ray_valid, jnp.where(exclude_start & (E == 0), 1, E + 1 - exclude_start.astype(jnp.int32)), 0)
+    return slots, E
+
+
 def _tie_min(v0, v1, v2):
     """min with ties to the higher axis, as the walk selects its next step (`walk._select`): bit-identical to
     the walk's choice when the candidates are -0.0 and +0.0."""
@@ -60,11 +67,10 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
     n = start.shape[0]
     delta = k1 - k0
     D = jnp.abs(delta)
-    E = D.sum(axis=-1, dtype=jnp.int32)
+    slots, E = _slots_needed(k0, k1, exclude_start, ray_valid)
     stuck = exclude_start & (E == 0)
     s = exclude_start.astype(jnp.int32)
     x = exclude_end
-    slots = jnp.where(ray_valid, jnp.where(stuck, 1, E + 1 - s), 0)
     walks = ray_valid & ~stuck & (E > 0)
     fast_ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, walks))
     if j0 is None:
@@ -153,9 +159,7 @@ def _ordered(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_
                        mode="scan")
     last = jnp.take_along_axis(w.exit, jnp.maximum(w.n_visits - 1, 0)[:, None], axis=1)[:, 0]
     # the ordered walk overflows when its visits exceed M; the order-free one needs up to one slot more
-    s = exclude_start.astype(jnp.int32)
-    E = jnp.abs(k1 - k0).sum(axis=-1, dtype=jnp.int32)
-    slots = jnp.where(ray_valid, jnp.where(exclude_start & (E == 0), 1, E + 1 - s), 0)
+    slots, _ = _slots_needed(k0, k1, exclude_start, ray_valid)
     return dataclasses.replace(w, overflow=w.overflow | (slots > M)), last
 
 
