@@ -51,7 +51,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import rules
-from .blocks import dense_cells, lookup_rows
+from .blocks import dense_cells, lookup_rows, rows_to_keys
 from .keys import voxel_centre
 from .layers import Layers
 from .params import MapParams, fdiv, no_fma
@@ -164,7 +164,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
         ic = jnp.minimum(idx, nv - 1)
         gk = g.ravel()[ic]
         ray = ic // max_steps
-        keys = row_keys(gk, block_coords, bd)
+        keys = rows_to_keys(gk, block_coords, bd, jnp)
         mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
         d_k, m_k = rules.miss_increment(o.ravel()[ic], cov[gk], mean_pos, count[gk], start[ray], end[ray], params)
         delta = delta.ravel().at[idx].set(d_k, mode="drop").reshape(o.shape)
@@ -188,15 +188,6 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
     ent = jnp.where(n_vis > 0, end_enter, fallback)
     entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(ent, mode="drop")
     return occ, miss, trav, entry, err_out
-
-
-def row_keys(rows, block_coords, block_dim: int):
-    """Layer rows [...] int32 -> global voxel keys [..., 3] int32 (inverse of `blocks.lookup_rows`)."""
-    shift = int(block_dim).bit_length() - 1
-    m = block_dim - 1
-    slot = rows >> (3 * shift)
-    local = jnp.stack([rows & m, (rows >> shift) & m, (rows >> (2 * shift)) & m], axis=-1)
-    return (block_coords[slot] << shift) + local
 
 
 # ----------------------------------------------------------------------------------------------------------------

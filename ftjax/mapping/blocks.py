@@ -181,6 +181,17 @@ def build_lookup_grid(block_coords: np.ndarray, slots: np.ndarray, table_min: in
                       gd.astype(np.int32))
 
 
+def rows_to_keys(rows, block_coords, block_dim: int, xp=np):
+    """Layer rows [...] -> global voxel keys [..., 3] int32 (the inverse of `lookup_rows`). block_coords:
+    [B_cap, 3] int32 block coordinate of each storage slot; xp: numpy (host) or jax.numpy (device)."""
+    shift = int(block_dim).bit_length() - 1
+    m = block_dim - 1
+    rows = rows.astype(xp.int32)
+    slot = rows >> (3 * shift)
+    local = xp.stack([rows & m, (rows >> shift) & m, (rows >> (2 * shift)) & m], axis=-1)
+    return ((block_coords[slot] << shift) + local).astype(xp.int32)
+
+
 DENSE_GRID_MAX = 1 << 24   # cells (int32 slots: 64 MiB); a chunk whose block box is larger uses LookupGrid
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from ftjax.errors import InputError
 
-from .blocks import BlockIndex
+from .blocks import BlockIndex, rows_to_keys
 from .layers import LAYER_SPEC, Layers
 from .state import MapStats, VoxelMap
 
@@ -112,12 +112,7 @@ def decode_mean_np(mean_coord: np.ndarray, resolution: float) -> np.ndarray:
 
 def row_keys(m: VoxelMap, rows: np.ndarray) -> np.ndarray:
     """Layer rows [V] -> global voxel keys [V, 3] int32."""
-    bd = m.block_dim
-    bv = bd ** 3
-    rows = np.asarray(rows, np.int64)
-    slot, local = rows // bv, rows % bv
-    loc = np.stack([local % bd, (local // bd) % bd, local // (bd * bd)], axis=-1)
-    return (m.index.coords[slot].astype(np.int64) * bd + loc).astype(np.int32)
+    return rows_to_keys(np.asarray(rows), m.index.coords, m.block_dim)
 
 
 def touched_rows(m: VoxelMap, min_count: int = 0) -> np.ndarray:

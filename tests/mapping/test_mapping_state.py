@@ -100,8 +100,7 @@ def test_new_map_rejects_non_power_of_two_blocks():
 
 
 def test_dense_grid_lookup_equals_the_compressed_grid_and_inverts():
-    from ftjax.mapping.batched import row_keys
-    from ftjax.mapping.blocks import DenseGrid
+    from ftjax.mapping.blocks import DenseGrid, rows_to_keys
 
     rng = np.random.default_rng(2)
     bd = 8
@@ -124,5 +123,6 @@ def test_dense_grid_lookup_equals_the_compressed_grid_and_inverts():
     # rows map back to their keys (the miss op recovers NDT voxel keys this way)
     coords = np.zeros((C // bd ** 3, 3), np.int32)
     coords[slots[slots >= 0]] = blocks[slots >= 0]
-    back = np.asarray(row_keys(jnp.asarray(got[0][got[1]]), jnp.asarray(coords), bd))
+    back = np.asarray(rows_to_keys(jnp.asarray(got[0][got[1]]), jnp.asarray(coords), bd, jnp))
+    assert np.array_equal(rows_to_keys(got[0][got[1]], coords, bd), back)   # the host twin
     assert np.array_equal(back, keys[got[1]])
