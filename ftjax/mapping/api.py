@@ -9,15 +9,16 @@ Per chunk of rays (host, vectorised numpy around a few jitted calls):
   3. per batch, dispatch the device ops of the ordering (`batched`: `miss_op` on segment rows, then one
      `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word;
   4. read the error words once per chunk. If op i failed (a visit in a block the block walk did not predict,
-     which only happens where the two walks disagree at a block corner; a walk or NDT-slot overflow; rays
-     outside the order-free walk's envelope), ops < i are applied and ops >= i changed nothing: allocate what
+     which only happens where the two walks disagree at a block corner; a walk or NDT-slot overflow; segment
+     rows outside the seed's envelope), ops < i are applied and ops >= i changed nothing: allocate what
      is missing (or enlarge the capacity, or re-plan the rays) and redo from op i. Nothing is ever dropped
      silently.
 
-Walk lengths are known on the host (`visits.visit_slots_needed_np`), so each ray gets exactly the segment
-rows it needs (`plan_segments`: rows of SEG_SLOTS slots, row counts padded to one of SEG_ROW_BUCKETS). The fallback
-layout (`plan_grouped`) groups rays into power-of-two step buckets. The number of distinct shapes compiled is
-counted in MapStats.compiles and logged.
+Walk lengths are known on the host, so each ray gets the segment rows it needs (`plan_segments`,
+`rowwalk.plan_rows_np`: rows of at most SEG_SLOTS visits, row counts padded to one of SEG_ROW_BUCKETS; a batch
+ends early rather than spill a few rows into a second, mostly padded op). The fallback layout (`plan_grouped`)
+is one unseeded row per ray in power-of-two widths. The number of distinct shapes compiled is counted in
+MapStats.compiles and logged.
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ from . import batched as B
 from .blocks import DenseGrid, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, unpack_block_keys
 from .rays import RayBatch
 from .state import VoxelMap, grow_capacity, with_index
+from .rowwalk import LAST_ROW, plan_rows_np, rows_per_ray_np
 from .visits import visit_slots_needed_np
 
 log = logging.getLogger("ftjax.mapping")
@@ -134,8 +136,6 @@ class _Chunk:
         self.n_outside = int((finite & ~self.valid).sum())
         self.n_clipped = int(self.clipped.sum())
         self.steps = np.where(self.valid, np.abs(self.ke.astype(np.int64) - self.ks).sum(axis=1) + 1, 0)
-        # order-free visit slots (`visits.visit_slots_needed_np`): one fewer when exclude-origin skips K0
-        self.slots = np.where(self.valid, np.maximum(self.steps - int(params.exclude_origin), 1), 0)
         # secondary samples: at the voxel of the original (unclipped) secondary point, range of the original ray
         sec = (rays.return_number > 0) & finite if params.secondary else np.zeros(n, bool)
         self.sec_key, vsec = point_to_key_np(np.where(finite[:, None], rays.samples, 0.0), params)
@@ -272,6 +272,22 @@ class _Driver:
         return with_index(self.m, self.index, self.layers).replace(last_exit=self.last_exit)
 
     # ---- op planning --------------------------------------------------------------------------------------
+    def batch_bounds(self, ch: _Chunk) -> list:
+        """[(b0, b1)] of the chunk's batches: batch_size rays each; for `batched`, a batch also ends before its
+        segment rows would exceed one full miss op (SEG_MAX_ROWS), so that its misses are one op of the largest
+        row bucket, not that op plus a small, mostly padded one."""
+        if self.ordering == "exact":
+            return [(b0, min(ch.n, b0 + self.bs)) for b0 in range(0, ch.n, self.bs)]
+        rows = np.zeros(ch.n, np.int64)
+        rows[ch.valid] = rows_per_ray_np(ch.ks[ch.valid], ch.ke[ch.valid], SEG_SLOTS)
+        bounds, b0 = [], 0
+        while b0 < ch.n:
+            cum = np.cumsum(rows[b0:b0 + self.bs])
+            b1 = b0 + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
+            bounds.append((b0, b1))
+            b0 = b1
+        return bounds
+
     def plan_batch(self, ch: _Chunk, b0: int, b1: int) -> list:
         rows = np.arange(b0, b1)
         if self.ordering == "exact":
@@ -283,30 +299,34 @@ class _Driver:
         return ops
 
     def plan_segments(self, ch: _Chunk, vrows: np.ndarray, b0: int) -> list:
-        """Miss ops of segment rows: each ray's visit slots cut into rows of SEG_SLOTS (one static width for
-        every ray length, so padding is at most one row per ray), split at ray boundaries into ops of at most
-        SEG_MAX_ROWS rows. op = ("seg", row -> chunk ray, SEG_SLOTS, b0, row slot offsets)."""
-        nseg = -(-ch.slots[vrows] // SEG_SLOTS)
+        """Miss ops of segment rows (`rowwalk.plan_rows_np`: each ray cut into rows of at most SEG_SLOTS visits,
+        one static width for every ray length), split at ray boundaries into ops of at most SEG_MAX_ROWS rows.
+        op = ("seg", row -> chunk ray, SEG_SLOTS, b0, (axis, kbeg, kend) per row)."""
+        ray, axis, kbeg, kend = plan_rows_np(ch.ks[vrows], ch.ke[vrows], SEG_SLOTS)
+        nrows = np.bincount(ray, minlength=len(vrows))
         ops = []
         start = 0
+        r0 = 0
         while start < len(vrows):
-            cum = np.cumsum(nseg[start:])
+            cum = np.cumsum(nrows[start:])
             stop = start + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
-            row, j0 = _segment_rows(ch.slots[vrows[start:stop]], SEG_SLOTS)
-            ops.append(("seg", vrows[start:stop][row], SEG_SLOTS, b0, j0))
-            start = stop
+            r1 = r0 + int(cum[stop - start - 1])
+            ops.append(("seg", vrows[ray[r0:r1]], SEG_SLOTS, b0, (axis[r0:r1], kbeg[r0:r1], kend[r0:r1])))
+            start, r0 = stop, r1
         return ops
 
     def plan_grouped(self, ch: _Chunk, vrows: np.ndarray, b0: int) -> list:
-        """Miss ops with one row per ray, grouped by power-of-two slot buckets (the ordered walk as fallback):
-        for rays the segment rows cannot take."""
+        """Miss ops with one row per ray, grouped by power-of-two slot buckets: unseeded rows, i.e. the ordered
+        walk, for rays the segment rows cannot take (outside the seed's envelope, or a row overflow)."""
         ops = []
         bucket = np.maximum(MIN_STEPS, 1 << np.ceil(np.log2(np.maximum(ch.steps[vrows], 1))).astype(np.int64))
         for mb in np.unique(bucket):
             g = vrows[bucket == mb]
             nmax = max(MIN_ROWS, VISIT_BUDGET // int(mb))
             for s0 in range(0, len(g), nmax):
-                ops.append(("miss", g[s0:s0 + nmax], int(mb), b0))
+                rows = g[s0:s0 + nmax]
+                zero = np.zeros(len(rows), np.int32)
+                ops.append(("miss", rows, int(mb), b0, (zero, zero, np.full(len(rows), LAST_ROW, np.int32))))
         return ops
 
     # ---- op execution -------------------------------------------------------------------------------------
@@ -316,24 +336,18 @@ class _Driver:
         C = L.occ.shape[0]
         p = self.p
         if kind in ("miss", "seg"):
-            seg = kind == "seg"
-            if seg:
-                n = _seg_rows(len(rows))
-                j0 = _padder(n)(op[4])
-                pos = np.where(op[4] == 0, rows - op[3], entry.shape[0])
-            else:
-                n = next_pow2(len(rows), max(8, MIN_VISITS // ms))
-                j0 = None
-                pos = rows - op[3]
+            n = _seg_rows(len(rows)) if kind == "seg" else next_pow2(len(rows), max(8, MIN_VISITS // ms))
+            axis, kbeg, kend = op[4]
+            pos = np.where(kbeg == 0, rows - op[3], entry.shape[0])   # a ray's first row writes its entry
             pad = _padder(n)
             k = max(MIN_NDT_SLOTS, n * ms // self.ndt_fraction)
             _count_compile(self.acc, kind, C, n, ms, k, entry.shape[0], self.grid_sig, p)
             occ, miss, trav, entry, err = B.miss_op(
                 L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err,
-                pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
+                _soa(pad(ch.start[rows])), _soa(pad(ch.end[rows])), _soa(pad(ch.ks[rows])), _soa(pad(ch.ke[rows])),
                 pad(ch.valid[rows], False), pad(ch.clipped[rows], False),
-                pad(pos.astype(np.int32), entry.shape[0]), j0, self.grid, self.block_coords, params=p,
-                max_steps=ms, ndt_slots=k)
+                pad(pos.astype(np.int32), entry.shape[0]), pad(axis), pad(kbeg), pad(kend, LAST_ROW), self.grid,
+                self.block_coords, params=p, max_steps=ms, ndt_slots=k)
             self.layers = L.replace(occ=occ, miss=miss, trav=trav)
             return err, entry
         if kind == "hit":
@@ -361,8 +375,8 @@ class _Driver:
         kind, rows, ms = op[0], op[1], op[2]
         p = self.p
         self.acc["redos"] = self.acc.get("redos", 0) + 1
-        if bits & B.MapError.NEEDS_ORDERED:
-            log.info("rays outside the order-free walk's envelope; redoing their batch with the ordered walk")
+        if kind == "seg" and bits & (B.MapError.NEEDS_ORDERED | B.MapError.WALK_OVERFLOW):
+            log.info("segment rows outside the seed's envelope or over their width; redoing their rays unseeded")
             return self.plan_grouped(ch, np.unique(rows), op[3])
         if bits & B.MapError.NDT_OVERFLOW:
             new = max(1, self.ndt_fraction // 8)
@@ -412,6 +426,11 @@ def _seg_rows(n: int) -> int:
     return -(-n // SEG_MAX_ROWS) * SEG_MAX_ROWS
 
 
+def _soa(a: np.ndarray) -> np.ndarray:
+    """[N, 3] -> contiguous [3, N] (per-axis rows: what the miss op's walk vectorises on CPU)."""
+    return np.ascontiguousarray(a.T)
+
+
 def _padder(n: int):
     def pad(a, fill=0):
         a = np.asarray(a)
@@ -427,7 +446,9 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
 
     ordering: 'batched' (GPU-like: per batch all misses, then all hits grouped by voxel; the fast default) or
       'exact' (OHM's CPU order, ray by ray; bit-exact with OHM, much slower).
-    batch_size: rays per batch (the unit of the batched semantics; default 4096, ohmpop's CPU batch).
+    batch_size: rays per batch (the unit of the batched semantics; default 4096, ohmpop's CPU batch). A
+      `batched` batch ends earlier when its rays need more than one miss op of segment rows (~3,900 forest
+      rays of ~7.5 m at 0.1 m): boundaries are a deterministic function of the rays.
     progress: show a tqdm bar.
     Rays that are NaN/Inf, outside the clip box or with a null key are dropped and counted in m.stats.
     """
@@ -458,7 +479,7 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
         stats["clipped"] += ch.n_clipped
         stats["secondary"] += int(ch.has_sec.sum())
         drv.prepare_chunk(ch)
-        batches = [drv.plan_batch(ch, b0, min(ch.n, b0 + bs)) for b0 in range(0, ch.n, bs)]
+        batches = [drv.plan_batch(ch, b0, b1) for b0, b1 in drv.batch_bounds(ch)]
         stats["batches"] += len(batches)
         ops = [op for b in batches for op in b]
         ops_batch = [i for i, b in enumerate(batches) for _ in b]

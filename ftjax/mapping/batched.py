@@ -2,16 +2,16 @@
 
 A batch is applied by a few jitted device ops that the host driver (`api.py`) chains:
 
-1. `miss_op` once per batch (more for very long rays). Its rows are *segments*: each ray's visit slots, in
-   the order-free layout of `visits.walk_visits_impl`, cut into rows of a few tens of slots, so one static
-   shape serves every ray length with little padding. Each slot is walked, mapped to a layer row through the
-   chunk's lookup (`blocks.DenseGrid` or `LookupGrid`), and the misses are applied against the pre-batch
+1. `miss_op` once per batch (more for very long rays). Its rows are *segment rows* (`rowwalk`): each ray's
+   visits cut at crossings of its dominant axis into rows of at most 32, each row walked in walk order from a
+   merge-rank seed, so one static shape serves every ray length. Each visit is mapped to a layer row through
+   the chunk's lookup (`blocks.DenseGrid` or `LookupGrid`), and the misses are applied against the pre-batch
    state, fully parallel: `occ = max(vmin, (occ == inf ? 0 : occ) + Σ δ)` with δ from
    `rules.miss_increment`, `miss += Σ is_miss`, `trav += Σ chord`. Misses never change S, μ or n, so several
-   miss ops of a batch are the same as one fused miss phase. The scatter-add starts from the stored value and
-   adds the increments in ray order, so a voxel that is only missed in a batch gets exactly the sequential
-   (OHM CPU) value. A batch outside the order-free walk's envelope (never seen on real rays) is redone with
-   one row per ray in power-of-two slot buckets, where the ordered walk is the fallback.
+   miss ops of a batch are the same as one fused miss phase. The scatter-adds start from the stored value and
+   add the increments in ray order, so a voxel that is only missed in a batch gets exactly the sequential
+   (OHM CPU) value. Rows whose seed is outside the placement's proven envelope (never seen on real rays) are
+   redone with one unseeded row per ray in power-of-two widths: the ordered walk itself.
 2. `hit_op` once per batch: the batch's samples sorted by sample voxel (stable, so ray order within a voxel).
    Every sample's *prior* state (mean, covariance, intensity statistics, count) is computed in closed form from
    segmented exclusive prefix sums in voxel-local float64 coordinates:
@@ -51,11 +51,13 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import rules
-from .blocks import dense_cells, lookup_rows, rows_to_keys
+from .blocks import dense_cells, lookup_rows, lookup_rows_xyz, rows_to_keys
 from .keys import voxel_centre
 from .layers import Layers
 from .params import MapParams, fdiv, no_fma
-from .visits import walk_visits_impl
+from .rowwalk import walk_rows
+from .visits import end_enter_range, walk_visits_impl
+from .walk import _geometry, _per_ray, reduce3
 
 F32 = jnp.float32
 F64 = jnp.float64
@@ -67,24 +69,26 @@ class MapError(enum.IntFlag):
     MISSING_BLOCK = 1      # a visit / sample falls in a block that is not allocated (or not in the grid)
     WALK_OVERFLOW = 2      # a ray needs more visit slots than the op's max_steps
     NDT_OVERFLOW = 4       # more NDT-rule visits than the op's ndt_slots capacity
-    NEEDS_ORDERED = 8      # segmented rows outside the order-free walk's envelope: redo them unsegmented
+    NEEDS_ORDERED = 8      # seeded segment rows outside the merge placement's envelope: redo them unseeded
 
 
-def _ray_length(start, end):
+def _ray_length(start, end, ax: int = -1):
     d = end - start
-    l2 = no_fma(d[..., 0] * d[..., 0]) + no_fma(d[..., 1] * d[..., 1])
-    return jnp.sqrt(l2 + no_fma(d[..., 2] * d[..., 2]))
+    dx, dy, dz = (d[0], d[1], d[2]) if ax == 0 else (d[..., 0], d[..., 1], d[..., 2])
+    l2 = no_fma(dx * dx) + no_fma(dy * dy)
+    return jnp.sqrt(l2 + no_fma(dz * dz))
 
 
-def _start_exit(start, end, key_start, params: MapParams):
-    """Exit range of the start voxel along the ray (m), for rays whose walk visited nothing."""
+def _start_exit(start, end, key_start, params: MapParams, ax: int = -1):
+    """Exit range of the start voxel along the ray (m), for rays whose walk visited nothing. [N, 3] inputs, or
+    [3, N] with ax 0."""
     c = voxel_centre(key_start, params)
     d = end - start
-    length = _ray_length(start, end)
+    length = _ray_length(start, end, ax)
     half = 0.5 * params.resolution
     bound = jnp.where(d < 0, c - half, c + half)
-    t = jnp.where(d != 0, fdiv((bound - start) * length[:, None], jnp.where(d != 0, d, 1.0)), jnp.inf)
-    return jnp.clip(jnp.min(t, axis=-1), 0.0, length)
+    t = jnp.where(d != 0, fdiv((bound - start) * _per_ray(length, ax), jnp.where(d != 0, d, 1.0)), jnp.inf)
+    return jnp.clip(reduce3(jnp.minimum, t, ax), 0.0, length)
 
 
 def compact_rows(mask, size: int):
@@ -109,18 +113,20 @@ def compact_rows(mask, size: int):
 @partial(jax.jit, static_argnames=("params", "max_steps", "ndt_slots"),
          donate_argnames=("occ", "miss", "trav", "entry"))
 def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key_start, key_end, ray_valid,
-            clipped_end, batch_pos, slot_offset, grid, block_coords, params: MapParams, max_steps: int,
-            ndt_slots: int):
-    """Walk one group of rays and apply their misses (order-free) against the current state.
+            clipped_end, batch_pos, seg_axis, seg_kbeg, seg_kend, grid, block_coords, params: MapParams,
+            max_steps: int, ndt_slots: int):
+    """Walk one group of segment rows and apply their misses (order-free) against the current state.
 
     occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
     entry: [H] float64 per batch position, the entry range of each ray's sample voxel (donated, written at
       batch_pos). err: [] int32 sticky MapError bits.
-    Rows: start, end: [N, 3] float64 (filtered rays); key_start, key_end: [N, 3] int32; ray_valid, clipped_end:
-    [N] bool; batch_pos: [N] int32 (H for padding, and for every row of a ray but its first).
-    slot_offset: None (one row per ray, M >= its slots) or [N] int32: row i holds the visit slots
-      slot_offset[i] .. + M - 1 of its ray (segment rows, `visits.walk_visits_impl`); rays outside the
-      order-free envelope then set NEEDS_ORDERED.
+    Rows (`rowwalk.plan_rows_np`; a ray's rows are consecutive, rays in batch order), per-axis arrays first
+    (`walk._geometry`'s ax 0): start, end: [3, N] float64 (filtered rays); key_start, key_end: [3, N] int32;
+    ray_valid, clipped_end: [N] bool; batch_pos: [N] int32
+    (H for padding, and for every row of a ray but its first); seg_axis, seg_kbeg, seg_kend: [N] int32, the
+    visits of row i are those of its ray with seg_axis step count in [seg_kbeg, seg_kend); max_steps: the row
+    width W. Seeded rows (seg_kbeg > 0) outside the merge placement's envelope set NEEDS_ORDERED, rows with
+    more than W visits WALK_OVERFLOW.
     grid: the chunk's lookup (`DenseGrid` or `LookupGrid` device_args()). block_coords: [B_cap, 3] int32 block
     coordinate of each storage slot.
     ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
@@ -132,62 +138,88 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
     C = occ.shape[0]
     bd = int(params.block_dim)
     missing_row = C + 1
+    ndt = params.ndt
 
-    def row_and_chord(w):
-        # the walk's only per-slot output: layer row (C: no visit, C + 1: block not in the lookup) in the low
-        # 32 bits, the float32 chord (traversal length) in the high 32, so XLA computes every slot once
-        rows, found = lookup_rows(w.keys, grid, bd, C)
-        r = jnp.where(w.valid, jnp.where(found, rows, missing_row), C).astype(U32)
-        chord = lax.bitcast_convert_type((w.exit - w.enter).astype(F32), U32)
-        return r.astype(jnp.uint64) | (chord.astype(jnp.uint64) << 32)
+    def row_and_chord(kx, ky, kz, enter, exit_, valid):
+        # the walk's only per-slot output, so that XLA computes each step once: the layer row (C: no visit,
+        # C + 1: block not in the lookup) in the low 32 bits, the float32 chord in the high 32. (The layers are
+        # read after the loop: a read of a donated layer inside it makes XLA copy the whole layer.)
+        rows, found = lookup_rows_xyz(kx, ky, kz, grid, bd, C)
+        word = jnp.where(valid, jnp.where(found, rows, missing_row), C).astype(U32)
+        chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
+        return word.astype(jnp.uint64) | (chord.astype(jnp.uint64) << 32)
 
-    packed, n_vis, overflow, end_enter, fast_ok = walk_visits_impl(
-        start, end, key_start, key_end, params.resolution, max_steps, params.exclude_origin, ~clipped_end,
-        ray_valid, params.region_dim, reduce=row_and_chord, slot_offset=slot_offset)
+    out, overflow, envelope_ok = walk_rows(start, end, key_start, key_end, seg_axis, seg_kbeg, seg_kend,
+                                           params.resolution, max_steps, params.exclude_origin, ~clipped_end,
+                                           ray_valid, params.region_dim, row_and_chord)
+    packed = out.T                                  # [N, W]: row-major is ray order, the order of the adds
     rows = (packed & 0xFFFFFFFF).astype(jnp.int32)
     chord = lax.bitcast_convert_type((packed >> 32).astype(U32), F32)
     bits = jnp.where(jnp.any(rows == missing_row), int(MapError.MISSING_BLOCK), 0)
     bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
-    if slot_offset is not None:
-        bits = jnp.where(fast_ok, bits, int(MapError.NEEDS_ORDERED))
-    visit = rows < C
+    bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED))
     g = jnp.minimum(rows, C - 1)
     o = occ[g]
-    delta = jnp.full(o.shape, params.miss_value, F32)
-    is_miss = jnp.ones(o.shape, bool)
-    if params.ndt:
-        # only voxels with enough samples use the NDT rule: compact them (few) before the float64 likelihoods
-        need = visit & (o != jnp.inf) & (count[g] >= params.sample_threshold)
-        nv = need.size
-        idx, n_need = compact_rows(need, ndt_slots)
+    unobserved = (rows < C) & (o == jnp.inf)
+    need = (rows < C) & (o != jnp.inf) & (count[g] >= params.sample_threshold) if ndt else jnp.zeros(rows.shape, bool)
+    if ndt:
+        # the few visits that need the NDT likelihood: rows with any first, then their slots
+        idx, n_need = compact_two_level(need, ndt_slots, max(64, ndt_slots // 4))
         bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
-        ic = jnp.minimum(idx, nv - 1)
-        gk = g.ravel()[ic]
+        ic = jnp.minimum(idx, need.size - 1)
+        gk = rows.ravel()[ic]
         ray = ic // max_steps
         keys = rows_to_keys(gk, block_coords, bd, jnp)
         mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
-        d_k, m_k = rules.miss_increment(o.ravel()[ic], cov[gk], mean_pos, count[gk], start[ray], end[ray], params)
-        delta = delta.ravel().at[idx].set(d_k, mode="drop").reshape(o.shape)
-        is_miss = is_miss.ravel().at[idx].set(m_k, mode="drop").reshape(o.shape)
+        d_k, m_k = rules.miss_increment(o.ravel()[ic], cov[gk], mean_pos, count[gk], start[:, ray].T,
+                                        end[:, ray].T, params)
     err_out = (err | bits).astype(jnp.int32)
     ok = err_out == 0
-    rows = jnp.where(visit & ok, rows, C)
-    # unobserved voxels start from 0 (OHM: first miss sets v = m); then the increments in ray order
-    occ = occ.at[jnp.where(o == jnp.inf, rows, C)].set(F32(0.0), mode="drop")
-    occ = occ.at[rows].add(delta, mode="drop")
+    visit = (rows < C) & ok
+    # A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only), so the plain
+    # misses and the NDT ones go to disjoint voxels, each in ray order: a voxel only missed gets exactly the
+    # sequential (OHM CPU) value. Unobserved voxels start from 0 (OHM: the first miss sets v = m).
+    plain = jnp.where(visit & ~need, rows, C)
+    occ = occ.at[jnp.where(visit & unobserved, rows, C)].set(F32(0.0), mode="drop")
+    occ = occ.at[plain].add(F32(params.miss_value), mode="drop")
     if params.ndt_tm:
-        miss = miss.at[rows].add(is_miss.astype(U32), mode="drop")
+        miss = miss.at[plain].add(U32(1), mode="drop")
     if params.traversal:
-        trav = trav.at[rows].add(chord, mode="drop")
+        trav = trav.at[jnp.where(visit, rows, C)].add(chord, mode="drop")
+    if ndt:
+        nrow = jnp.where(ok & (idx < need.size), gk, C)
+        occ = occ.at[nrow].add(d_k, mode="drop")
+        if params.ndt_tm:
+            miss = miss.at[nrow].add(m_k.astype(U32), mode="drop")
 
     # entry range of the sample voxel: the range at which the walk enters it (the walk excludes the sample voxel
     # of an unclipped ray), else the start voxel's exit when exclude-origin skipped every visit, else 0 (same
     # voxel).
-    same = jnp.all(key_start == key_end, axis=-1)
-    fallback = jnp.where(same, 0.0, _start_exit(start, end, key_start, params))
-    ent = jnp.where(n_vis > 0, end_enter, fallback)
+    _, _, t0, dt, _ = _geometry(start, end, key_start, params.resolution, params.region_dim, ax=0)
+    D = jnp.abs(key_end - key_start)
+    E = reduce3(jnp.add, D, ax=0)
+    s, x = int(params.exclude_origin), clipped_end.astype(jnp.int32) ^ 1
+    n_vis = jnp.where(ray_valid, jnp.where(bool(s) & (E == 0), 1 - x, E + 1 - s - x), 0)
+    same = E == 0
+    fallback = jnp.where(same, 0.0, _start_exit(start, end, key_start, params, ax=0))
+    ent = jnp.where(n_vis > 0, end_enter_range(t0, dt, D, ax=0), fallback)
     entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(ent, mode="drop")
     return occ, miss, trav, entry, err_out
+
+
+def compact_two_level(mask, size: int, row_size: int):
+    """`compact_rows` for a sparse mask [N, M]: the rows with any True entry are compacted first (room for
+    `row_size`), then the entries of those rows (room for `size`). Returns (flat indices into mask [size], padded
+    with N*M, and the count of True entries, or size + 1 when rows were dropped: either way, a count above
+    `size` means entries were dropped)."""
+    n, m = mask.shape
+    rows, n_rows = compact_rows(jnp.any(mask, axis=1)[None, :], row_size)
+    r = jnp.minimum(rows, n - 1)
+    sub = mask[r] & (rows < n)[:, None]
+    idx, count = compact_rows(sub, size)
+    i = jnp.minimum(idx, row_size * m - 1)
+    flat = r[i // m] * m + i % m
+    return jnp.where(idx < row_size * m, flat, n * m), jnp.where(n_rows > row_size, size + 1, count)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -245,15 +245,19 @@ class DenseGrid:
         return (np.stack([x, y, z], axis=-1) + self.bmin).astype(np.int32)
 
 
+def _dense_cell(bx, by, bz, bmin, gdims, size: int):
+    import jax.numpy as jnp
+
+    rx, ry, rz = bx - bmin[0], by - bmin[1], bz - bmin[2]
+    inside = (rx >= 0) & (rx < gdims[0]) & (ry >= 0) & (ry < gdims[1]) & (rz >= 0) & (rz < gdims[2])
+    cell = (rz * gdims[1] + ry) * gdims[0] + rx
+    return jnp.where(inside, cell, size).astype(jnp.int32), inside
+
+
 def dense_cells(block_keys, bmin, gdims, size: int):
     """Device side: block coords [..., 3] int32 -> (cell [...] int32, inside [...] bool) of a DenseGrid box;
     cells outside the box are `size` (a scatter with mode='drop' ignores them)."""
-    import jax.numpy as jnp
-
-    rel = block_keys - bmin
-    inside = jnp.all((rel >= 0) & (rel < gdims), axis=-1)
-    cell = (rel[..., 2] * gdims[1] + rel[..., 1]) * gdims[0] + rel[..., 0]
-    return jnp.where(inside, cell, size).astype(jnp.int32), inside
+    return _dense_cell(block_keys[..., 0], block_keys[..., 1], block_keys[..., 2], bmin, gdims, size)
 
 
 def lookup_rows(keys, grid_args, block_dim: int, sentinel: int):
@@ -265,28 +269,35 @@ def lookup_rows(keys, grid_args, block_dim: int, sentinel: int):
     grid_args may also be DenseGrid.device_args() (3 arrays instead of 6).
     Returns (rows [...] int32, found [...] bool).
     """
+    return lookup_rows_xyz(keys[..., 0], keys[..., 1], keys[..., 2], grid_args, block_dim, sentinel)
+
+
+def lookup_rows_xyz(kx, ky, kz, grid_args, block_dim: int, sentinel: int):
+    """`lookup_rows` on the three key components (each [...] int32): no stacked [..., 3] array, which would
+    split an XLA fusion that computes the keys."""
     import jax.numpy as jnp
 
     shift = int(block_dim).bit_length() - 1
-    b = jnp.right_shift(keys, shift)                  # arithmetic shift == floor division for negatives
-    local = keys - jnp.left_shift(b, shift)
+    # arithmetic shift == floor division for negatives
+    b = [jnp.right_shift(k, shift) for k in (kx, ky, kz)]
+    lx, ly, lz = (k - jnp.left_shift(bk, shift) for k, bk in zip((kx, ky, kz), b))
     if len(grid_args) == 3:
         grid, bmin, gdims = grid_args
-        cell, inside = dense_cells(b, bmin, gdims, grid.shape[0])
+        cell, inside = _dense_cell(*b, bmin, gdims, grid.shape[0])
         slot = grid[jnp.minimum(cell, grid.shape[0] - 1)]
-        found = inside & (slot >= 0)
-        row = (slot * block_dim + local[..., 2]) * block_dim
-        row = (row + local[..., 1]) * block_dim + local[..., 0]
-        return jnp.where(found, row, sentinel).astype(jnp.int32), found
-    table, off, amin, alen, grid, gd = grid_args
-    rel = b - amin
-    inside = jnp.all((rel >= 0) & (rel < alen), axis=-1)
-    rel = jnp.clip(rel, 0, alen - 1)
-    c = table[off + rel]                              # [..., 3] compressed coordinate, -1 if unused
-    inside = inside & jnp.all(c >= 0, axis=-1)
-    cell = (c[..., 0] * gd[1] + c[..., 1]) * gd[2] + c[..., 2]
-    slot = grid[jnp.clip(cell, 0, grid.shape[0] - 1)]
+    else:
+        table, off, amin, alen, grid, gd = grid_args
+        inside = None
+        c = []
+        for a in range(3):
+            rel = b[a] - amin[a]
+            ins = (rel >= 0) & (rel < alen[a])
+            ca = table[off[a] + jnp.clip(rel, 0, alen[a] - 1)]   # compressed coordinate, -1 if unused
+            ins = ins & (ca >= 0)
+            inside = ins if inside is None else inside & ins
+            c.append(ca)
+        cell = (c[0] * gd[1] + c[1]) * gd[2] + c[2]
+        slot = grid[jnp.clip(cell, 0, grid.shape[0] - 1)]
     found = inside & (slot >= 0)
-    row = (slot * block_dim + local[..., 2]) * block_dim
-    row = (row + local[..., 1]) * block_dim + local[..., 0]
+    row = ((slot * block_dim + lz) * block_dim + ly) * block_dim + lx
     return jnp.where(found, row, sentinel).astype(jnp.int32), found

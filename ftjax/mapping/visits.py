@@ -1,6 +1,6 @@
 """The order-free visit set of rays: the voxels OHM's line walk passes, each computed on its own slot.
 
-The `batched` miss phase and the block prediction only need *which* voxels a ray visits and each visit's
+The block prediction (and the `missing_visits` fallback) only need *which* voxels a ray visits and each visit's
 enter/exit ranges, not the walk order. `walk_visits` computes them without walking: slot j of ray i holds
 candidate c = j + exclude_start[i], where
 
@@ -15,7 +15,8 @@ min_b T_b(count_b) over the axes not yet at K1, or the ray length once the count
 computed with the same rounded operations as `walk.walk_rays`, so the visit set is bit-identical to the
 ordered walk's; only the slot order differs (tests/mapping/test_mapping_visits.py). There is no per-ray table
 to fill (the ordered merge walk scatters every event to its rank), and any slot range of a ray can be computed
-on its own, which is what lets the miss phase cut rays into short segment rows.
+on its own, which is what lets the block walk cut rays into short segment rows. (The miss phase walks its
+segment rows in order from a seed instead, `rowwalk.py`: cheaper per visit on CPU.)
 
 The slot of the end voxel K1 (the event with every count at D) is invalid for exclude_end rays, so valid slots
 are not a prefix. A ray needs E + 1 - exclude_start slots (E = |K1 - K0|_1), one more than its visit count when
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .walk import Walk, _event_time, _geometry, _prepare, _walk_merge, merge_envelope_ok
+from .walk import Walk, _event_time, _geometry, _prepare, _walk_merge, latest_crossing, merge_envelope_ok
 
 _INF = np.inf
 
@@ -48,6 +49,14 @@ def _slots_needed(k0, k1, exclude_start, ray_valid):
     E = jnp.abs(k1 - k0).sum(axis=-1, dtype=jnp.int32)
     slots = jnp.where(ray_valid, jnp.where(exclude_start & (E == 0), 1, E + 1 - exclude_start.astype(jnp.int32)), 0)
     return slots, E
+
+
+def end_enter_range(t0, dt, D, ax: int = -1):
+    """[N] float64: the range at which the walk enters K1, i.e. its latest face crossing (what the ordered walk
+    gives as the exit of its last visit before K1); -inf when K0 == K1. t0, dt: [N, 3] (`walk._geometry`);
+    D: [N, 3] int32 |K1 - K0|. ax 0: [3, N] arrays."""
+    tl = jnp.where(D > 0, _event_time(t0, dt, jnp.maximum(D - 1, 0)), -_INF)
+    return latest_crossing(*((tl[0], tl[1], tl[2]) if ax == 0 else (tl[:, 0], tl[:, 1], tl[:, 2])))
 
 
 def _tie_min(v0, v1, v2):
@@ -142,13 +151,7 @@ def _visits(start, end, k0, k1, resolution, M, exclude_start, exclude_end, ray_v
     n_visits = jnp.where(ray_valid, jnp.where(stuck, 1 - x.astype(jnp.int32), E + 1 - s - x.astype(jnp.int32)),
                          0)
     n_visits = (n_visits if j0 is not None else jnp.minimum(n_visits, M)).astype(jnp.int32)
-    # range at which the walk enters K1 (the last event, i.e. the latest crossing); what the ordered walk gives
-    # as the exit of its last visit before K1
-    # (merge order is T ascending, ties to the higher axis, so the last event is the latest crossing with ties
-    # to the lower axis: the same bits when the candidates are -0.0 and +0.0)
-    tl = jnp.where(D > 0, _event_time(t0, dt, jnp.maximum(D - 1, 0)), -_INF)
-    e01 = jnp.where(tl[:, 1] > tl[:, 0], tl[:, 1], tl[:, 0])
-    end_enter = jnp.where(tl[:, 2] > e01, tl[:, 2], e01)
+    end_enter = end_enter_range(t0, dt, D)
     w = Walk(keys=jnp.where(valid[..., None], keys, 0), enter=jnp.where(valid, enter, 0.0),
              exit=jnp.where(valid, exit_, 0.0), valid=valid, n_visits=n_visits, overflow=overflow)
     return w, end_enter, fast_ok

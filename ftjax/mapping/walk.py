@@ -56,6 +56,18 @@ def walk_steps_needed_np(key_start, key_end) -> np.ndarray:
     return d.sum(axis=-1) + 1
 
 
+def reduce3(op, x, ax: int = -1):
+    """op folded over the axis `ax` of size 3 (x_0 op x_1 op x_2): elementwise, so XLA CPU fuses it, where a
+    reduce over a minor axis of 3 becomes its own, slow kernel."""
+    c = (x[0], x[1], x[2]) if ax == 0 else (x[..., 0], x[..., 1], x[..., 2])
+    return op(op(c[0], c[1]), c[2])
+
+
+def _per_ray(v, ax: int):
+    """A per-ray [N] value broadcast against per-axis arrays ([N, 3] for ax -1, [3, N] for ax 0)."""
+    return v[None, :] if ax == 0 else v[:, None]
+
+
 def _centre(key, resolution, region_dim):
     # Same arithmetic as keys.voxel_centre, inlined to take the static scalars directly.
     k = key.astype(jnp.int64) + region_dim // 2
@@ -87,20 +99,23 @@ def _prepare(start, end, key_start, key_end, exclude_start, exclude_end, ray_val
     return start, end, k0, k1, exclude_start, exclude_end, ray_valid
 
 
-def _geometry(start, end, k0, resolution, region_dim):
+def _geometry(start, end, k0, resolution, region_dim, ax: int = -1):
     """OHM's per-ray DDA set-up: (length [N], has_len [N], t0 [N,3], dt [N,3], sd [N,3] int32).
 
     t0: range of the first face crossing per axis; dt: range between crossings (inf on a still axis);
-    sd: step sign. Every operation is rounded as OHM writes it (see the module docstring)."""
+    sd: step sign. Every operation is rounded as OHM writes it (see the module docstring).
+    ax 0: start, end, k0 and the per-axis results are [3, N] instead (structure of arrays: XLA CPU vectorises
+    contiguous per-axis rows, not a minor axis of 3)."""
     d = end - start
-    l2 = no_fma(d[:, 0] * d[:, 0]) + no_fma(d[:, 1] * d[:, 1])
-    l2 = l2 + no_fma(d[:, 2] * d[:, 2])
+    dx, dy, dz = (d[0], d[1], d[2]) if ax == 0 else (d[:, 0], d[:, 1], d[:, 2])
+    l2 = no_fma(dx * dx) + no_fma(dy * dy)
+    l2 = l2 + no_fma(dz * dz)
     has_len = l2 > 1e-6  # OHM's epsilon is on the squared length
     length = jnp.where(has_len, jnp.sqrt(l2), 0.0)
     neg = d < 0.0
     safe_len = jnp.where(has_len, length, 1.0)
-    dirn = fdiv(d, safe_len[:, None])
-    inv = jnp.where(has_len[:, None], fdiv(1.0, dirn), 0.0)  # ±inf on a zero component, as OHM
+    dirn = fdiv(d, _per_ray(safe_len, ax))
+    inv = jnp.where(_per_ray(has_len, ax), fdiv(1.0, dirn), 0.0)  # ±inf on a zero component, as OHM
 
     # Barrier: XLA would otherwise fold the centre's "+ res/2" into the box's "± res/2" (one rounding less).
     c0 = no_fma(_centre(k0, resolution, region_dim), k0 == np.iinfo(np.int32).min)
@@ -206,17 +221,24 @@ def _event_time(t0, dt, m):
     return jnp.where(m == 0, t0, t0 + no_fma(dt * m.astype(jnp.float64)))
 
 
-def merge_envelope_ok(t0, dt, delta, sd, has_len, walks):
+def latest_crossing(t_x, t_y, t_z):
+    """The latest of three crossing ranges, ties to the lower axis: the merge order steps tied axes from the
+    higher one down, so this is the last event's value (the same bits when the candidates are -0.0 and +0.0)."""
+    e01 = jnp.where(t_y > t_x, t_y, t_x)
+    return jnp.where(t_z > e01, t_z, e01)
+
+
+def merge_envelope_ok(t0, dt, delta, sd, has_len, walks, ax: int = -1):
     """[N] bool: the one-comparison merge placement is provably exact for this ray (see above). t0, dt: [N, 3]
     (`_geometry`); delta: [N, 3] int32 K1 - K0; sd: [N, 3] step signs; has_len, walks: [N] bool (rays that do
-    not walk are always fine)."""
+    not walk are always fine). ax 0: the per-axis arrays are [3, N]."""
     mov = delta != 0
     t_last = _event_time(t0, dt, jnp.maximum(jnp.abs(delta) - 1, 0))
-    tabs = jnp.max(jnp.where(mov, jnp.maximum(jnp.abs(t0), jnp.abs(t_last)), 0.0), axis=-1)
-    env = jnp.where(mov, jnp.isfinite(t_last) & jnp.isfinite(t0) & (dt > 0) & (dt * 2.0 ** 40 > tabs[:, None]),
+    tabs = reduce3(jnp.maximum, jnp.where(mov, jnp.maximum(jnp.abs(t0), jnp.abs(t_last)), 0.0), ax)
+    env = jnp.where(mov, jnp.isfinite(t_last) & jnp.isfinite(t0) & (dt > 0) & (dt * 2.0 ** 40 > _per_ray(tabs, ax)),
                     True)
-    env = jnp.all(env | ~has_len[:, None], axis=-1)
-    same_dir = jnp.all((delta == 0) | ((delta > 0) == (sd > 0)), axis=-1)
+    env = reduce3(jnp.logical_and, env | ~_per_ray(has_len, ax), ax)
+    same_dir = reduce3(jnp.logical_and, (delta == 0) | ((delta > 0) == (sd > 0)), ax)
     return ~walks | (env & same_dir)
 
 

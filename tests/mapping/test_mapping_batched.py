@@ -146,8 +146,8 @@ def _grouped_plan(self, ch, b0, b1):
 
 
 def test_grouped_layout_equals_segment_rows(monkeypatch):
-    # the fallback layout (one row per ray, other op order) gives the same map up to summation order
-    rays = scene_rays(20, seed=4)
+    # the fallback layout (one unseeded row per ray, other op order) gives the same map up to summation order
+    rays = scene_rays(20, seed=4, length=(0.4, 4.0))
     ref = integrate(new_map(P_NDT), rays, "batched")
     monkeypatch.setattr(api._Driver, "plan_batch", _grouped_plan)
     got = integrate(new_map(P_NDT), rays, "batched")
@@ -169,16 +169,16 @@ def test_walk_overflow_is_redone(monkeypatch):
     _same_maps(ref, got)
 
 
-def test_rays_outside_the_order_free_envelope_take_the_ordered_walk(monkeypatch):
-    from ftjax.mapping import visits
+def test_rays_outside_the_seed_envelope_take_the_ordered_walk(monkeypatch):
+    from ftjax.mapping import rowwalk
 
-    rays = scene_rays(20, seed=4)
+    rays = scene_rays(20, seed=4, length=(2.0, 4.0))     # every ray is several segment rows
     ref = integrate(new_map(P_NDT), rays, "batched")
-    monkeypatch.setattr(visits, "merge_envelope_ok", lambda t0, *a: jnp.zeros(t0.shape[0], bool))
+    monkeypatch.setattr(rowwalk, "merge_envelope_ok", lambda t0, *a, **k: jnp.zeros(t0.shape[-1], bool))
     # 4^3 storage blocks (the same voxel values) make a parameter set no other test uses, so the jitted ops are
     # traced again, with the patched envelope
     got = integrate(new_map(MapParams(block_dim=4)), rays, "batched")
-    assert got.stats.redos > 0          # every segment op reported NEEDS_ORDERED and was redone grouped
+    assert got.stats.redos > 0          # the segment op reported NEEDS_ORDERED and was redone unseeded
     tables_close(voxel_table(ref), voxel_table(got))
 
 
@@ -225,28 +225,30 @@ def test_far_apart_rays_unbounded_and_memory_follows_volume():
     assert t["key"][:, 0].min() < -9000 and t["key"][:, 0].max() > 9000
 
 
-def test_segment_plan_covers_every_slot_once_and_splits_at_ray_boundaries(monkeypatch):
+def test_segment_plan_covers_every_ray_once_and_splits_at_ray_boundaries(monkeypatch):
     monkeypatch.setattr(api, "SEG_MAX_ROWS", 64)          # small ops, so that batches split
     rng = np.random.default_rng(12)
 
-    class Ch:                                              # the only chunk field plan_segments reads
-        slots = rng.integers(1, 300, 500)
-        slots[7] = 64 * api.SEG_SLOTS * 3                  # one ray longer than an op: an op of its own
+    class Ch:                                              # the only chunk fields plan_segments reads
+        ks = rng.integers(-100, 100, (500, 3)).astype(np.int32)
+        ke = (ks + rng.integers(-150, 150, (500, 3))).astype(np.int32)
+        ke[7] = ks[7] + 64 * api.SEG_SLOTS * 2             # one ray longer than an op: an op of its own
 
     vrows = np.union1d(rng.choice(500, 400, replace=False), [7])
     ops = api._Driver.plan_segments(None, Ch, vrows, b0=0)
     assert any(len(op[1]) > 64 for op in ops) and len(ops) > 10
-    seen = {}
-    for kind, row_ray, width, b0, j0 in ops:
+    seen = []
+    for kind, row_ray, width, b0, (axis, kbeg, kend) in ops:
         assert kind == "seg" and width == api.SEG_SLOTS
         assert len(row_ray) <= 64 or len(np.unique(row_ray)) == 1
+        assert len(axis) == len(kbeg) == len(kend) == len(row_ray)
         for r in np.unique(row_ray):
             assert r not in seen, "a ray split across two ops"
-            seen[r] = np.sort(j0[row_ray == r])
-    assert sorted(seen) == list(vrows)
-    for r, offs in seen.items():
-        want = np.arange(0, Ch.slots[r], api.SEG_SLOTS)   # rows start every SEG_SLOTS and cover every slot
-        assert np.array_equal(offs, want)
+            seen.append(r)
+            rows = np.nonzero(row_ray == r)[0]
+            assert np.array_equal(rows, np.arange(rows[0], rows[-1] + 1))  # a ray's rows are consecutive
+            assert kbeg[rows[0]] == 0 and np.array_equal(kbeg[rows[1:]], kend[rows[:-1]])
+    assert seen == list(vrows)                             # every ray once, in batch order
 
 
 def test_batched_compiles_a_few_shapes_once():

@@ -1,0 +1,150 @@
+"""OHM's line walk on *segment rows*: each ray's visits cut into short rows, every row walked in walk order.
+
+The batched miss phase needs every visit of every ray exactly once, with its enter and exit ranges
+(`spec/mapping.md` §5.2), in one static shape for every ray length. Rows of one width W give that. A ray is
+cut at the face crossings of its dominant axis A (the axis with the most crossings D_A): row i holds the visits
+whose A step count lies in [i K, (i + 1) K). It starts in the voxel entered by A crossing number i K - 1
+(0-based; row 0 starts in K0) and ends just before crossing (i + 1) K - 1. `plan_rows_np` picks K per ray so
+that a row has at most W visits (checked on the device: a longer row reports overflow). A ray with at most W
+slots is one row.
+
+Row i > 0 is *seeded* by the merge-rank placement of `walk.py`: the per-axis step counts at its first event
+come from one estimate and one exact comparison per axis. That is exact inside the proven envelope
+(`walk.merge_envelope_ok`); every seeded row must be inside it. From the seed the row is walked like
+`walk._walk_scan`: step the axis with the smallest next crossing T_b(c_b) = t0_b + dt_b c_b, ties to the
+higher axis. A voxel's enter range is its latest crossing, max_b T_b(c_b - 1) (the event that entered it;
+ties resolve to the lower axis, the later step). Its exit range is the smallest next crossing, or the ray
+length in K1. Unseeded rows (row 0, so every one-row ray) are the ordered walk itself and need no envelope.
+
+The loop carries one int64 per row: three 21-bit step counts and a done bit. Everything else is recomputed
+from the counts at each step. That keeps XLA's loop body at two fused kernels (carried state in several
+arrays costs one kernel and one copy per array and step, 2x slower on CPU). Keys and ranges are bit-identical
+to the ordered walk's (tests/mapping/test_mapping_rowwalk.py).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .walk import _event_time, _geometry, latest_crossing, merge_envelope_ok, reduce3
+
+_INF = np.inf
+COUNT_BITS = 21
+MAX_AXIS_STEPS = (1 << COUNT_BITS) - 1   # crossings per axis a row walk can count (a 200 km ray at 0.1 m)
+_DONE = 62                               # bit of the carried word: the row is finished
+LAST_ROW = 1 << 30                       # kend of a ray's last row: it ends where the ray does
+
+
+def _split(key_start, key_end, width: int):
+    """Per ray: (dominant axis A, A crossings per row K, number of rows); see `plan_rows_np`."""
+    D = np.abs(np.asarray(key_end, np.int64) - np.asarray(key_start, np.int64)).reshape(-1, 3)
+    if len(D) and D.max() > MAX_AXIS_STEPS:
+        raise ValueError(f"a ray crosses more than {MAX_AXIS_STEPS} voxel faces on one axis")
+    A = np.argmax(D, axis=1)
+    DA = D[np.arange(len(D)), A]
+    r = (D.sum(axis=1) - DA + 2) / np.maximum(DA - 1, 1)
+    K = np.maximum(1, np.floor((width - 2) / (1.0 + r))).astype(np.int64)
+    nrows = np.where(D.sum(axis=1) + 1 <= width, 1, DA // K + 1)
+    return A, K, nrows
+
+
+def rows_per_ray_np(key_start, key_end, width: int) -> np.ndarray:
+    """[N] int64: the rows `plan_rows_np` cuts each ray into."""
+    return _split(key_start, key_end, width)[2]
+
+
+def plan_rows_np(key_start, key_end, width: int):
+    """Cut rays into rows of at most `width` visits (host numpy).
+
+    key_start, key_end: [N, 3] int voxel keys. Returns (ray [R] int64: the ray of each row, rows in ray order;
+    axis [R] int32: the ray's dominant axis A; kbeg, kend [R] int32: the row holds the visits whose A step
+    count c_A is in [kbeg, kend)).
+    K (A crossings per row) bounds a row's visits: a row spans at most K dt_A of range, in which the axis b
+    crosses at most K dt_A / dt_b + 1 faces, and dt_A / dt_b = |dir_b| / |dir_A| < (D_b + 1) / (D_A - 1); so a
+    row has at most K (1 + r) + 2 visits with r the sum of those bounds, and K = floor((width - 2) / (1 + r))
+    keeps it within `width` (forest rays fill ~80 % of the slots). A ray with at most `width` slots is one row.
+    """
+    A, K, nrows = _split(key_start, key_end, width)
+    ray = np.repeat(np.arange(len(A)), nrows)
+    i = np.arange(len(ray)) - np.repeat(np.cumsum(nrows) - nrows, nrows)
+    kr = K[ray]
+    kbeg = i * kr
+    kend = np.where(i == nrows[ray] - 1, LAST_ROW, (i + 1) * kr)
+    return ray, A[ray].astype(np.int32), kbeg.astype(np.int32), kend.astype(np.int32)
+
+
+def _seed_counts(tau, A, kbeg, t0, dt, D, has_len):
+    """Per-axis step counts after event (A, kbeg - 1) at range tau: three [R] int32 (`walk._merge_counts` for one
+    event per row, with the reciprocal estimate of `visits._visits`). t0, dt, D: [3, R]."""
+    inv_dt = jnp.where(dt > 0, 1.0 / jnp.where(dt > 0, dt, 1.0), 0.0)
+    out = []
+    for b in range(3):
+        t0b, dtb, Db = t0[b], dt[b], D[b]
+        higher = A < b
+        est = jnp.where(has_len & (Db > 0),
+                        jnp.clip(jnp.round((tau - t0b) * inv_dt[b]), 0.0, Db.astype(jnp.float64)), 0.0)
+        est = jnp.where(has_len, est.astype(jnp.int32), jnp.where(higher, Db, 0))
+        tb = _event_time(t0b, dtb, est)
+        p = (est < Db) & ((tb < tau) | ((tb == tau) & higher))
+        out.append(jnp.where(A == b, kbeg, est + p.astype(jnp.int32)))
+    return out
+
+
+def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: float, width: int, exclude_start,
+              exclude_end, ray_valid, region_dim: int, emit):
+    """Walk R segment rows (traceable, for use inside jitted ops).
+
+    start, end: [3, R] float64 m (each row's ray; per-axis rows, see `walk._geometry`); key_start, key_end:
+    [3, R] int32; axis, kbeg, kend: [R] int32
+    (`plan_rows_np`); exclude_start, exclude_end, ray_valid: [R] bool; resolution, width, region_dim: static.
+    emit(kx, ky, kz, enter, exit, valid) -> ONE [R] array per step (keys int32, ranges float64 m, valid bool;
+    several outputs would make XLA compute the step once per output).
+    Returns (out [W, R]: emit's value at each step, slot-major; overflow [R] bool: a valid row with more than
+    W visits; ok [] bool: every seeded row is inside the merge placement's envelope -- else the seeds, and so
+    those rows, are unreliable and the caller must redo their rays unseeded).
+    """
+    length, has_len, t0, dt, sd = _geometry(start, end, key_start, resolution, region_dim, ax=0)
+    delta = key_end - key_start
+    D = jnp.abs(delta)
+    E = reduce3(jnp.add, D, ax=0)
+    stuck = exclude_start & (E == 0)     # OHM's ExcludeStartVoxel step off K0 == K1: one visit of K1 entered at inf
+    seeded = kbeg > 0
+    needs_seed = ray_valid & seeded & (E > 0)
+    ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, needs_seed, ax=0) | ~needs_seed)
+
+    def pick_a(v):
+        return jnp.where(axis == 0, v[0], jnp.where(axis == 1, v[1], v[2]))
+
+    tau = _event_time(pick_a(t0), pick_a(dt), jnp.maximum(kbeg - 1, 0))
+    c0 = [jnp.where(seeded, c, 0).astype(jnp.int64) for c in _seed_counts(tau, axis, kbeg, t0, dt, D, has_len)]
+    word = c0[0] | (c0[1] << COUNT_BITS) | (c0[2] << 2 * COUNT_BITS) | \
+        jnp.where(ray_valid, 0, 1 << _DONE).astype(jnp.int64)
+    skip_first = ~seeded & exclude_start & ~stuck
+    Ds, t0s, dts = D, t0, dt
+    mask = (1 << COUNT_BITS) - 1
+
+    def body(w, j):
+        done = (w >> _DONE) != 0
+        c = [((w >> (COUNT_BITS * b)) & mask).astype(jnp.int32) for b in range(3)]
+        tn = [jnp.where(c[b] < Ds[b], _event_time(t0s[b], dts[b], c[b]), _INF) for b in range(3)]
+        at_end = (c[0] == Ds[0]) & (c[1] == Ds[1]) & (c[2] == Ds[2])
+        lt01 = tn[0] < tn[1]
+        t01 = jnp.where(lt01, tn[0], tn[1])
+        lt2 = t01 < tn[2]
+        step = jnp.where(lt2, jnp.where(lt01, 0, 1), 2)          # ties to the higher axis, as `walk._select`
+        exit_ = jnp.where(at_end, length, jnp.where(lt2, t01, tn[2]))
+        tl = [jnp.where(c[b] > 0, _event_time(t0s[b], dts[b], jnp.maximum(c[b] - 1, 0)), -_INF) for b in range(3)]
+        enter = jnp.where((c[0] == 0) & (c[1] == 0) & (c[2] == 0), 0.0, latest_crossing(*tl))
+        enter = jnp.where(stuck & (j == 0), _INF, enter)
+        valid = ~done & ~(exclude_end & at_end) & ~((j == 0) & skip_first)
+        out = emit(key_start[0] + sd[0] * c[0], key_start[1] + sd[1] * c[1], key_start[2] + sd[2] * c[2], enter,
+                   exit_, valid)
+        c_a = jnp.where(axis == 0, c[0], jnp.where(axis == 1, c[1], c[2]))
+        finish = done | at_end | ((step == axis) & (c_a + 1 >= kend))
+        w = jnp.where(finish, w | (1 << _DONE), w + jnp.left_shift(jnp.int64(1), (COUNT_BITS * step).astype(jnp.int64)))
+        return w, out
+
+    w, out = lax.scan(body, word, jnp.arange(width, dtype=jnp.int32))
+    return out, ((w >> _DONE) == 0) & ray_valid, ok
+
