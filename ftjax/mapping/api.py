@@ -36,7 +36,7 @@ from . import batched as B
 from .blocks import DenseGrid, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, unpack_block_keys
 from .rays import RayBatch
 from .state import VoxelMap, grow_capacity, with_index
-from .rowwalk import LAST_ROW, plan_rows_np, rows_per_ray_np
+from .rowwalk import LAST_ROW, MAX_AXIS_STEPS, plan_rows_np, rows_per_ray_np
 from .visits import visit_slots_needed_np
 
 log = logging.getLogger("ftjax.mapping")
@@ -135,7 +135,14 @@ class _Chunk:
         self.n_nonfinite = int((~finite).sum())
         self.n_outside = int((finite & ~self.valid).sum())
         self.n_clipped = int(self.clipped.sum())
-        self.steps = np.where(self.valid, np.abs(self.ke.astype(np.int64) - self.ks).sum(axis=1) + 1, 0)
+        dk = np.abs(self.ke.astype(np.int64) - self.ks)
+        too_long = self.valid & (dk.max(axis=1) > MAX_AXIS_STEPS)
+        if too_long.any():
+            i = int(np.argmax(too_long))
+            raise InputError(f"ray {i} of this batch crosses {int(dk[i].max())} voxel faces on one axis, more than "
+                             f"the {MAX_AXIS_STEPS} a walk counts ({MAX_AXIS_STEPS * params.resolution / 1000:.0f} km "
+                             "at this resolution): drop it, or set a ray_length_max")
+        self.steps = np.where(self.valid, dk.sum(axis=1) + 1, 0)
         # secondary samples: at the voxel of the original (unclipped) secondary point, range of the original ray
         sec = (rays.return_number > 0) & finite if params.secondary else np.zeros(n, bool)
         self.sec_key, vsec = point_to_key_np(np.where(finite[:, None], rays.samples, 0.0), params)

@@ -48,6 +48,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import rules
@@ -159,9 +160,13 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
     bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
     bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED))
     g = jnp.minimum(rows, C - 1)
-    o = occ[g]
-    unobserved = (rows < C) & (o == jnp.inf)
-    need = (rows < C) & (o != jnp.inf) & (count[g] >= params.sample_threshold) if ndt else jnp.zeros(rows.shape, bool)
+    if not ndt:
+        need = jnp.zeros(rows.shape, bool)
+    elif params.sample_threshold >= 1:
+        # a voxel with samples has been hit, so it is observed: the count alone decides (no occupancy read)
+        need = (rows < C) & (count[g] >= params.sample_threshold)
+    else:
+        need = (rows < C) & (occ[g] != jnp.inf)
     if ndt:
         # the few visits that need the NDT likelihood: rows with any first, then their slots
         idx, n_need = compact_two_level(need, ndt_slots, max(64, ndt_slots // 4))
@@ -171,26 +176,28 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
         ray = ic // max_steps
         keys = rows_to_keys(gk, block_coords, bd, jnp)
         mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
-        d_k, m_k = rules.miss_increment(o.ravel()[ic], cov[gk], mean_pos, count[gk], start[:, ray].T,
+        d_k, m_k = rules.miss_increment(occ[gk], cov[gk], mean_pos, count[gk], start[:, ray].T,
                                         end[:, ray].T, params)
     err_out = (err | bits).astype(jnp.int32)
     ok = err_out == 0
     visit = (rows < C) & ok
     # A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only), so the plain
     # misses and the NDT ones go to disjoint voxels, each in ray order: a voxel only missed gets exactly the
-    # sequential (OHM CPU) value. Unobserved voxels start from 0 (OHM: the first miss sets v = m).
-    plain = jnp.where(visit & ~need, rows, C)
-    occ = occ.at[jnp.where(visit & unobserved, rows, C)].set(F32(0.0), mode="drop")
-    occ = occ.at[plain].add(F32(params.miss_value), mode="drop")
-    if params.ndt_tm:
-        miss = miss.at[plain].add(U32(1), mode="drop")
-    if params.traversal:
-        trav = trav.at[jnp.where(visit, rows, C)].add(chord, mode="drop")
+    # sequential (OHM CPU) value. An unobserved voxel's first miss sets v = m (OHM): the plain update is
+    # v <- (v == inf ? 0 : v) + m, one read-modify-write per visit. The NDT adds go first: their increments
+    # read the pre-op occupancy, and after the plain update XLA would copy the whole layer to keep it.
     if ndt:
         nrow = jnp.where(ok & (idx < need.size), gk, C)
         occ = occ.at[nrow].add(d_k, mode="drop")
         if params.ndt_tm:
             miss = miss.at[nrow].add(m_k.astype(U32), mode="drop")
+    plain = jnp.where(visit & ~need, rows, C)
+    m_val, zero = np.float32(params.miss_value), np.float32(0.0)     # numpy: the combiner may not close over tracers
+    occ = occ.at[plain].apply(lambda v: jnp.where(v == np.inf, zero, v) + m_val, mode="drop")
+    if params.ndt_tm:
+        miss = miss.at[plain].add(U32(1), mode="drop")
+    if params.traversal:
+        trav = trav.at[jnp.where(visit, rows, C)].add(chord, mode="drop")
 
     # entry range of the sample voxel: the range at which the walk enters it (the walk excludes the sample voxel
     # of an unclipped ray), else the start voxel's exit when exclude-origin skipped every visit, else 0 (same

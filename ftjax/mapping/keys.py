@@ -59,6 +59,9 @@ def point_to_key_np(p, params: MapParams):
 
 def _region_local(key, dim, xp):
     k = key.astype(xp.int64) + dim // 2
+    if dim & (dim - 1) == 0:     # a power of two (the default 32): an arithmetic shift is the floor division,
+        shift = dim.bit_length() - 1   # and vectorises where a 64-bit division does not
+        return k >> shift, k & (dim - 1)
     r = xp.floor_divide(k, dim)
     return r, k - r * dim
 

@@ -39,8 +39,7 @@ LAST_ROW = 1 << 30                       # kend of a ray's last row: it ends whe
 def _split(key_start, key_end, width: int):
     """Per ray: (dominant axis A, A crossings per row K, number of rows); see `plan_rows_np`."""
     D = np.abs(np.asarray(key_end, np.int64) - np.asarray(key_start, np.int64)).reshape(-1, 3)
-    if len(D) and D.max() > MAX_AXIS_STEPS:
-        raise ValueError(f"a ray crosses more than {MAX_AXIS_STEPS} voxel faces on one axis")
+    assert not len(D) or D.max() <= MAX_AXIS_STEPS, "rays beyond MAX_AXIS_STEPS are rejected by the driver"
     A = np.argmax(D, axis=1)
     DA = D[np.arange(len(D)), A]
     r = (D.sum(axis=1) - DA + 2) / np.maximum(DA - 1, 1)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ftjax.mapping.keys import _region_local
 from ftjax.mapping.params import fdiv, no_fma
 
 _INF = np.inf
@@ -70,9 +71,7 @@ def _per_ray(v, ax: int):
 
 def _centre(key, resolution, region_dim):
     # Same arithmetic as keys.voxel_centre, inlined to take the static scalars directly.
-    k = key.astype(jnp.int64) + region_dim // 2
-    r = jnp.floor_divide(k, region_dim)
-    q = k - r * region_dim
+    r, q = _region_local(key, region_dim, jnp)
     R = region_dim * resolution
     never = key == np.iinfo(np.int32).min  # data-dependent barrier predicate (params.no_fma)
     c = no_fma(r.astype(jnp.float32).astype(jnp.float64) * R, never) - 0.5 * R

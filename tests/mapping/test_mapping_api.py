@@ -118,6 +118,21 @@ def test_unknown_ordering_and_bad_batch_are_input_errors():
         integrate(m, small_rays(4), "batched", batch_size=-1)
 
 
+def test_a_ray_beyond_the_walk_counters_is_an_input_error_before_any_allocation():
+    # 240 km along x at 0.1 m: more face crossings than a walk counts (2^21 - 1). OHM's int16 region keys keep
+    # every ray within that for 32-voxel regions; 64-voxel regions double the key range. Nothing is allocated.
+    p = MapParams(region_dim=64)
+    m = new_map(p, block_capacity=4)
+    o = np.array([[0.0, 0.0, 0.5], [-120_000.0, 0.0, 0.5]])
+    s = np.array([[1.0, 0.2, 0.1], [120_000.0, 0.0, 0.5]])
+    with pytest.raises(InputError, match="ray 1 .* ray_length_max"):
+        integrate(m, RayBatch(o, s, np.ones(2, np.float32), np.zeros(2, np.uint8)))
+    assert m.num_blocks == 0
+    clipped = integrate(new_map(MapParams(region_dim=64, ray_length_max=20.0)),
+                        RayBatch(o, s, np.ones(2, np.float32), np.zeros(2, np.uint8)))
+    assert clipped.stats.rays_integrated == 2 and clipped.stats.clipped == 1
+
+
 def test_exact_incremental_calls_equal_one_call_and_no_recompile():
     rays = small_rays(300, seed=1)
     one = voxel_table(integrate(new_map(P), rays, "exact", batch_size=256))
