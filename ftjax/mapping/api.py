@@ -280,17 +280,27 @@ class _Driver:
 
     # ---- op planning --------------------------------------------------------------------------------------
     def batch_bounds(self, ch: _Chunk) -> list:
-        """[(b0, b1)] of the chunk's batches: batch_size rays each; for `batched`, a batch also ends before its
-        segment rows would exceed one full miss op (SEG_MAX_ROWS), so that its misses are one op of the largest
-        row bucket, not that op plus a small, mostly padded one."""
+        """[(b0, b1)] of the chunk's batches: at most batch_size rays each; for `batched`, also at most one full
+        miss op of segment rows (SEG_MAX_ROWS), and the chunk's rows spread evenly over its batches. (Cutting
+        4096-ray batches would leave most of them a second, mostly padded op, and a greedy cut a small tail
+        batch per chunk: both cost time and compiles.)"""
         if self.ordering == "exact":
             return [(b0, min(ch.n, b0 + self.bs)) for b0 in range(0, ch.n, self.bs)]
         rows = np.zeros(ch.n, np.int64)
         rows[ch.valid] = rows_per_ray_np(ch.ks[ch.valid], ch.ke[ch.valid], SEG_SLOTS)
-        bounds, b0 = [], 0
+        cum = np.cumsum(rows)
+        k0 = max(-(-ch.n // self.bs), -(-int(cum[-1]) // SEG_MAX_ROWS), 1)
+        for k in range(k0, k0 + 4):
+            cuts = np.searchsorted(cum, cum[-1] * np.arange(1, k) / k, side="right")
+            edges = np.concatenate([[0], cuts, [ch.n]])
+            sizes = np.diff(edges)
+            seg = np.diff(np.concatenate([[0], cum[edges[1:] - 1]]))
+            if np.all(sizes > 0) and np.all(sizes <= self.bs) and np.all((seg <= SEG_MAX_ROWS) | (sizes == 1)):
+                return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+        bounds, b0 = [], 0                    # uneven rays (a few very long ones): greedy
         while b0 < ch.n:
-            cum = np.cumsum(rows[b0:b0 + self.bs])
-            b1 = b0 + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
+            c = np.cumsum(rows[b0:b0 + self.bs])
+            b1 = b0 + max(1, int(np.searchsorted(c, SEG_MAX_ROWS, side="right")))
             bounds.append((b0, b1))
             b0 = b1
         return bounds

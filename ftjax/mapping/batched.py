@@ -143,8 +143,9 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
 
     def row_and_chord(kx, ky, kz, enter, exit_, valid):
         # the walk's only per-slot output, so that XLA computes each step once: the layer row (C: no visit,
-        # C + 1: block not in the lookup) in the low 32 bits, the float32 chord in the high 32. (The layers are
-        # read after the loop: a read of a donated layer inside it makes XLA copy the whole layer.)
+        # C + 1: block not in the lookup) in the low 32 bits, the float32 chord in the high 32. The layers are
+        # read after the loop: inside it, a read of a donated layer makes XLA copy the whole layer, and even a
+        # read of `count` made the loop ~25 % slower.
         rows, found = lookup_rows_xyz(kx, ky, kz, grid, bd, C)
         word = jnp.where(valid, jnp.where(found, rows, missing_row), C).astype(U32)
         chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
@@ -169,7 +170,9 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
         need = (rows < C) & (occ[g] != jnp.inf)
     if ndt:
         # the few visits that need the NDT likelihood: rows with any first, then their slots
-        idx, n_need = compact_two_level(need, ndt_slots, max(64, ndt_slots // 4))
+        # (forest rays: ~1 % of the slots, in ~15 % of the rows; the row room is half the slot room, at most
+        # every row, so that the driver's 8x growth on overflow grows both)
+        idx, n_need = compact_two_level(need, ndt_slots, min(need.shape[0], max(64, ndt_slots // 2)))
         bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
         ic = jnp.minimum(idx, need.size - 1)
         gk = rows.ravel()[ic]
@@ -192,10 +195,11 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
         if params.ndt_tm:
             miss = miss.at[nrow].add(m_k.astype(U32), mode="drop")
     plain = jnp.where(visit & ~need, rows, C)
-    m_val, zero = np.float32(params.miss_value), np.float32(0.0)     # numpy: the combiner may not close over tracers
+    # (numpy scalars: a scatter combiner may not close over tracers; no update arrays to materialise)
+    m_val, zero, one = np.float32(params.miss_value), np.float32(0.0), np.uint32(1)
     occ = occ.at[plain].apply(lambda v: jnp.where(v == np.inf, zero, v) + m_val, mode="drop")
     if params.ndt_tm:
-        miss = miss.at[plain].add(U32(1), mode="drop")
+        miss = miss.at[plain].apply(lambda v: v + one, mode="drop")
     if params.traversal:
         trav = trav.at[jnp.where(visit, rows, C)].add(chord, mode="drop")
 
