@@ -1,4 +1,5 @@
-"""Line-walk benchmark: the merge walk (`walk_rays`) against the sequential scan (`walk_rays_scan`), measured
+"""Line-walk benchmark: the merge walk (`walk_rays`) against the sequential scan (`walk_rays_scan`), and the
+miss phase's two segment-row layouts (`visits` order-free slots against `rowwalk` seeded ordered rows), measured
 back to back in the same run. Prints one JSON object (measures; never asserts times).
 
 Synthetic rays for N=16384 and each M (step counts uniform in [0.3M, 0.9M], so no overflow), and forest-like
@@ -129,22 +130,111 @@ def forest(n_rays, repeats, chunk=16384, seed=0):
             "times_s": times, "identical": _identical(outs["scan"], outs["merge"])}
 
 
+def segment_rows(n_rays, repeats, width=32, rows_per_op=16384, seed=0):
+    """Forest rays cut into segment rows of `width`, walked in ops of `rows_per_op` rows by both layouts; each
+    slot looks its block up in a 2^22-cell table (like the miss op's dense block grid) and emits one u64 mixed
+    from the looked-up row, its key and its enter / exit bits. Reports visits/s and whether both layouts
+    produced the same multiset of visits."""
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    from ftjax.mapping.filters import filter_rays
+    from ftjax.mapping.keys import point_to_key_np
+    from ftjax.mapping.params import MapParams
+    from ftjax.mapping.rowwalk import plan_rows_np, walk_rows
+    from ftjax.mapping.visits import visit_slots_needed_np, walk_visits_impl
+
+    spec = importlib.util.spec_from_file_location("bench_mapping", Path(__file__).with_name("bench_mapping.py"))
+    bm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bm)
+    rays = bm.forest_rays(n_rays, seed)
+    p = MapParams()
+    f = jax.tree.map(np.asarray, jax.jit(filter_rays, static_argnames="params")(rays.origins, rays.samples,
+                                                                              params=p))
+    start, end = f.start[f.valid], f.end[f.valid]
+    ks, _ = point_to_key_np(start, p)
+    ke, _ = point_to_key_np(end, p)
+
+    grid = jax.device_put(np.random.default_rng(seed).integers(0, 1 << 16, 1 << 22).astype(np.int32))
+
+    def mix(kx, ky, kz, enter, exit_, valid):
+        cell = ((kz >> 3) * 997 + (ky >> 3) * 131 + (kx >> 3)) & ((1 << 22) - 1)
+        row = grid[cell] * 512 + (kz & 7) * 64 + (ky & 7) * 8 + (kx & 7)
+        h = (kx.astype(jnp.uint64) * 0x9E3779B1) ^ (ky.astype(jnp.uint64) << 21) ^ (kz.astype(jnp.uint64) << 42)
+        h = h ^ (row.astype(jnp.uint64) << 7)
+        h = h ^ lax.bitcast_convert_type(enter, jnp.uint64) ^ (lax.bitcast_convert_type(exit_, jnp.uint64) >> 1)
+        return jnp.where(valid, h, 0)
+
+    @jax.jit
+    def seeded(s, e, a, b, axis, kb, kd, rv):
+        out, over, ok = walk_rows(s.T, e.T, a.T, b.T, axis, kb, kd, p.resolution, width, jnp.zeros_like(rv),
+                                  jnp.zeros_like(rv), rv, p.region_dim, mix)
+        return out.T, ok
+
+    @jax.jit
+    def order_free(s, e, a, b, j0, rv):
+        def red(w):
+            return mix(w.keys[..., 0], w.keys[..., 1], w.keys[..., 2], w.enter, w.exit, w.valid)
+        out, _, _, _, ok = walk_visits_impl(s, e, a, b, p.resolution, width, jnp.zeros_like(rv), jnp.zeros_like(rv),
+                                            rv, p.region_dim, reduce=red, slot_offset=j0)
+        return out, ok
+
+    def ops(ray, extra):
+        res = []
+        for lo in range(0, len(ray), rows_per_op):
+            sel = np.arange(lo, min(len(ray), lo + rows_per_op))
+            pad = rows_per_op - len(sel)
+            r = np.concatenate([ray[sel], np.zeros(pad, ray.dtype)])
+            rv = np.concatenate([np.ones(len(sel), bool), np.zeros(pad, bool)])
+            ex = [np.concatenate([x[sel], np.zeros(pad, x.dtype)]) for x in extra]
+            res.append([jax.device_put(x) for x in (start[r], end[r], ks[r], ke[r], *ex, rv)])
+        return res
+
+    ray_s, axis, kb, kd = plan_rows_np(ks, ke, width)
+    slots = visit_slots_needed_np(ks, ke, False)
+    nseg = -(-slots // width)
+    ray_o = np.repeat(np.arange(len(slots)), nseg)
+    j0 = ((np.arange(len(ray_o)) - np.repeat(np.cumsum(nseg) - nseg, nseg)) * width).astype(np.int32)
+    ops_s, ops_o = ops(ray_s, [axis, kb, kd]), ops(ray_o, [j0])
+    fns = {"order_free_slots": lambda: [order_free(*a) for a in ops_o],
+           "seeded_rows": lambda: [seeded(*a) for a in ops_s]}
+    first, med, times, outs = _time_pair(fns, repeats)
+
+    def visits(res):
+        v = np.concatenate([np.asarray(o).ravel() for o, _ in res])
+        return np.sort(v[v != 0])
+
+    visits_total = int(slots.sum())
+    return {"rays": len(start), "width": width, "rows_per_op": rows_per_op, "visits": visits_total,
+            "rows": {"order_free_slots": len(ray_o), "seeded_rows": len(ray_s)},
+            "visits_per_s": {k: visits_total / v for k, v in med.items()},
+            "speedup": med["order_free_slots"] / med["seeded_rows"],
+            "compile_s": {k: first[k] - med[k] for k in fns}, "times_s": times,
+            "envelope_ok": bool(all(bool(ok) for res in outs.values() for _, ok in res)),
+            "identical_visits": bool(np.array_equal(visits(outs["order_free_slots"]), visits(outs["seeded_rows"])))}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=16384)
     ap.add_argument("--ms", default="32,64,128,256")
     ap.add_argument("--forest-rays", type=int, default=65536)
+    ap.add_argument("--segment-rays", type=int, default=65536, help="forest rays for the segment-row layouts")
     ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args()
     import jax
 
     import ftjax  # noqa: F401
 
-    out = {"device": str(jax.devices()[0]), "uptime_before": _uptime(), "synthetic": [], "forest": None}
+    out = {"device": str(jax.devices()[0]), "uptime_before": _uptime(), "synthetic": [], "forest": None,
+           "segment_rows": None}
     for M in [int(m) for m in a.ms.split(",") if m]:
         out["synthetic"].append(synthetic(a.n, M, a.repeats))
     if a.forest_rays > 0:
         out["forest"] = forest(a.forest_rays, a.repeats)
+    if a.segment_rays > 0:
+        out["segment_rows"] = segment_rows(a.segment_rays, a.repeats)
     out["uptime_after"] = _uptime()
     print(json.dumps(out))
 
