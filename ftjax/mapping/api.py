@@ -112,9 +112,10 @@ def _exact_op(layers, err, last_exit, start, end, key_start, key_end, ray_valid,
 
 
 class _Chunk:
-    """Host arrays of one chunk of rays after filtering and keying (rows = the chunk's rays, in order)."""
+    """Host arrays of one chunk of rays after filtering and keying (rows = the chunk's rays, in order; `first`:
+    the index of its first ray in the integrate call, for error messages)."""
 
-    def __init__(self, rays: RayBatch, params):
+    def __init__(self, rays: RayBatch, params, first: int = 0):
         from .keys import point_to_key_np
 
         n = len(rays)
@@ -139,7 +140,7 @@ class _Chunk:
         too_long = self.valid & (dk.max(axis=1) > MAX_AXIS_STEPS)
         if too_long.any():
             i = int(np.argmax(too_long))
-            raise InputError(f"ray {i} of this batch crosses {int(dk[i].max())} voxel faces on one axis, more than "
+            raise InputError(f"ray {first + i} crosses {int(dk[i].max())} voxel faces on one axis, more than "
                              f"the {MAX_AXIS_STEPS} a walk counts ({MAX_AXIS_STEPS * params.resolution / 1000:.0f} km "
                              "at this resolution): drop it, or set a ray_length_max")
         self.steps = np.where(self.valid, dk.sum(axis=1) + 1, 0)
@@ -489,7 +490,7 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
     t0 = time.perf_counter()
     chunk = max(CHUNK_RAYS // bs, 1) * bs
     for c0 in range(0, n, chunk):
-        ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p)
+        ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p, first=c0)
         stats["rays_integrated"] += int(ch.valid.sum())
         stats["rejected_nonfinite"] += ch.n_nonfinite
         stats["rejected_outside"] += ch.n_outside
