@@ -251,6 +251,40 @@ def test_segment_plan_covers_every_ray_once_and_splits_at_ray_boundaries(monkeyp
     assert seen == list(vrows)                             # every ray once, in batch order
 
 
+def test_batch_bounds_cover_the_chunk_within_both_limits():
+    rng = np.random.default_rng(13)
+
+    class Ch:                                              # the chunk fields batch_bounds reads
+        n = 3000
+        ks = rng.integers(-50, 50, (n, 3)).astype(np.int32)
+        ke = (ks + rng.integers(-80, 80, (n, 3))).astype(np.int32)
+        valid = rng.random(n) < 0.9
+        valid[5] = True
+
+    class Drv:
+        ordering, bs = "batched", 700
+
+    def check(max_rows, expect_even):
+        rows = np.zeros(Ch.n, np.int64)
+        rows[Ch.valid] = api.rows_per_ray_np(Ch.ks[Ch.valid], Ch.ke[Ch.valid], api.SEG_SLOTS)
+        b = api._Driver.batch_bounds(Drv, Ch)
+        assert b[0][0] == 0 and b[-1][1] == Ch.n and all(x[1] == y[0] for x, y in zip(b, b[1:]))
+        sizes = np.array([b1 - b0 for b0, b1 in b])
+        seg = np.array([rows[b0:b1].sum() for b0, b1 in b])
+        assert sizes.min() > 0 and sizes.max() <= Drv.bs
+        assert np.all((seg <= max_rows) | (sizes == 1))
+        if expect_even:                                    # the rows spread evenly, no small tail batch
+            assert seg.min() > 0.8 * seg.max()
+        return b
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(api, "SEG_MAX_ROWS", 2000)
+        check(2000, True)
+        Ch.ke[5] = Ch.ks[5] + 100000                       # one ray with more rows than an op: greedy, own batch
+        b = check(2000, False)
+        assert (5, 6) in b
+
+
 def test_batched_compiles_a_few_shapes_once():
     # a parameter set no other test uses, so every signature is new to this process
     p = MapParams(block_dim=4, hit_prob=0.91)
