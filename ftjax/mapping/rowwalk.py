@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .walk import _event_time, _geometry, latest_crossing, merge_envelope_ok, reduce3
+from .walk import _event_time, _geometry, _merge_counts, latest_crossing, merge_envelope_ok, reduce3
 
 _INF = np.inf
 COUNT_BITS = 21
@@ -73,23 +73,6 @@ def plan_rows_np(key_start, key_end, width: int):
     return ray, A[ray].astype(np.int32), kbeg.astype(np.int32), kend.astype(np.int32)
 
 
-def _seed_counts(tau, A, kbeg, t0, dt, D, has_len):
-    """Per-axis step counts after event (A, kbeg - 1) at range tau: three [R] int32 (`walk._merge_counts` for one
-    event per row, with the reciprocal estimate of `visits._visits`). t0, dt, D: [3, R]."""
-    inv_dt = jnp.where(dt > 0, 1.0 / jnp.where(dt > 0, dt, 1.0), 0.0)
-    out = []
-    for b in range(3):
-        t0b, dtb, Db = t0[b], dt[b], D[b]
-        higher = A < b
-        est = jnp.where(has_len & (Db > 0),
-                        jnp.clip(jnp.round((tau - t0b) * inv_dt[b]), 0.0, Db.astype(jnp.float64)), 0.0)
-        est = jnp.where(has_len, est.astype(jnp.int32), jnp.where(higher, Db, 0))
-        tb = _event_time(t0b, dtb, est)
-        p = (est < Db) & ((tb < tau) | ((tb == tau) & higher))
-        out.append(jnp.where(A == b, kbeg, est + p.astype(jnp.int32)))
-    return out
-
-
 def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: float, width: int, exclude_start,
               exclude_end, ray_valid, region_dim: int, emit):
     """Walk R segment rows (traceable, for use inside jitted ops).
@@ -116,24 +99,25 @@ def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: floa
         return jnp.where(axis == 0, v[0], jnp.where(axis == 1, v[1], v[2]))
 
     tau = _event_time(pick_a(t0), pick_a(dt), jnp.maximum(kbeg - 1, 0))
-    c0 = [jnp.where(seeded, c, 0).astype(jnp.int64) for c in _seed_counts(tau, axis, kbeg, t0, dt, D, has_len)]
+    # the counts after event (A, kbeg - 1): the merge placement for one event per row
+    seed = _merge_counts(tau[:, None], axis[:, None], jnp.maximum(kbeg - 1, 0)[:, None], t0.T, dt.T, D.T, has_len)
+    c0 = [jnp.where(seeded, c[:, 0], 0).astype(jnp.int64) for c in seed]
     word = c0[0] | (c0[1] << COUNT_BITS) | (c0[2] << 2 * COUNT_BITS) | \
         jnp.where(ray_valid, 0, 1 << _DONE).astype(jnp.int64)
     skip_first = ~seeded & exclude_start & ~stuck
-    Ds, t0s, dts = D, t0, dt
     mask = (1 << COUNT_BITS) - 1
 
     def body(w, j):
         done = (w >> _DONE) != 0
         c = [((w >> (COUNT_BITS * b)) & mask).astype(jnp.int32) for b in range(3)]
-        tn = [jnp.where(c[b] < Ds[b], _event_time(t0s[b], dts[b], c[b]), _INF) for b in range(3)]
-        at_end = (c[0] == Ds[0]) & (c[1] == Ds[1]) & (c[2] == Ds[2])
+        tn = [jnp.where(c[b] < D[b], _event_time(t0[b], dt[b], c[b]), _INF) for b in range(3)]
+        at_end = (c[0] == D[0]) & (c[1] == D[1]) & (c[2] == D[2])
         lt01 = tn[0] < tn[1]
         t01 = jnp.where(lt01, tn[0], tn[1])
         lt2 = t01 < tn[2]
         step = jnp.where(lt2, jnp.where(lt01, 0, 1), 2)          # ties to the higher axis, as `walk._select`
         exit_ = jnp.where(at_end, length, jnp.where(lt2, t01, tn[2]))
-        tl = [jnp.where(c[b] > 0, _event_time(t0s[b], dts[b], jnp.maximum(c[b] - 1, 0)), -_INF) for b in range(3)]
+        tl = [jnp.where(c[b] > 0, _event_time(t0[b], dt[b], jnp.maximum(c[b] - 1, 0)), -_INF) for b in range(3)]
         enter = jnp.where((c[0] == 0) & (c[1] == 0) & (c[2] == 0), 0.0, latest_crossing(*tl))
         enter = jnp.where(stuck & (j == 0), _INF, enter)
         valid = ~done & ~(exclude_end & at_end) & ~((j == 0) & skip_first)
