@@ -85,12 +85,12 @@ def synthetic(n, M, repeats, seed=0):
             "times_s": times, "identical": _identical(outs["scan"], outs["merge"])}
 
 
-def forest(n_rays, repeats, chunk=16384, seed=0):
+def _forest_walk_input(n_rays, seed):
+    """bench_mapping's forest rays, filtered and keyed: (params, start, end, key_start, key_end)."""
     import jax
     from ftjax.mapping.filters import filter_rays
     from ftjax.mapping.keys import point_to_key_np
     from ftjax.mapping.params import MapParams
-    from ftjax.mapping.walk import walk_rays, walk_rays_scan, walk_steps_needed_np
 
     spec = importlib.util.spec_from_file_location("bench_mapping", Path(__file__).with_name("bench_mapping.py"))
     bm = importlib.util.module_from_spec(spec)
@@ -102,6 +102,14 @@ def forest(n_rays, repeats, chunk=16384, seed=0):
     start, end = f.start[f.valid], f.end[f.valid]
     ks, _ = point_to_key_np(start, p)
     ke, _ = point_to_key_np(end, p)
+    return p, start, end, ks, ke
+
+
+def forest(n_rays, repeats, chunk=16384, seed=0):
+    import jax
+    from ftjax.mapping.walk import walk_rays, walk_rays_scan, walk_steps_needed_np
+
+    p, start, end, ks, ke = _forest_walk_input(n_rays, seed)
     need = walk_steps_needed_np(ks, ke)
     bucket = np.maximum(32, 2 ** np.ceil(np.log2(np.maximum(need, 1))).astype(int))
     groups = []
@@ -139,22 +147,10 @@ def segment_rows(n_rays, repeats, width=32, rows_per_op=16384, seed=0):
     import jax.numpy as jnp
     from jax import lax
 
-    from ftjax.mapping.filters import filter_rays
-    from ftjax.mapping.keys import point_to_key_np
-    from ftjax.mapping.params import MapParams
     from ftjax.mapping.rowwalk import plan_rows_np, walk_rows
     from ftjax.mapping.visits import visit_slots_needed_np, walk_visits_impl
 
-    spec = importlib.util.spec_from_file_location("bench_mapping", Path(__file__).with_name("bench_mapping.py"))
-    bm = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bm)
-    rays = bm.forest_rays(n_rays, seed)
-    p = MapParams()
-    f = jax.tree.map(np.asarray, jax.jit(filter_rays, static_argnames="params")(rays.origins, rays.samples,
-                                                                              params=p))
-    start, end = f.start[f.valid], f.end[f.valid]
-    ks, _ = point_to_key_np(start, p)
-    ke, _ = point_to_key_np(end, p)
+    p, start, end, ks, ke = _forest_walk_input(n_rays, seed)
 
     grid = jax.device_put(np.random.default_rng(seed).integers(0, 1 << 16, 1 << 22).astype(np.int32))
 
