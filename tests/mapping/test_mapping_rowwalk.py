@@ -11,7 +11,8 @@ from ftjax.mapping.params import MapParams
 from ftjax.mapping.rowwalk import plan_rows_np, walk_rows
 from ftjax.mapping.walk import walk_rays_scan
 
-from test_mapping_walk import RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays
+from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays,
+                               visit_tuples)
 
 P = MapParams()
 RES = P.resolution
@@ -44,12 +45,6 @@ def _walk_as_rows(s, e, ks, ke, exs, exe, rv, width, plan_width=None):
     return ray, (np.stack([kx, ky, kz], -1), en, ex, va), np.asarray(overflow)[:n], bool(ok)
 
 
-def _visits(keys, enter, exit_, valid):
-    """Valid visits in slot order, as (key, enter bits, exit bits) tuples."""
-    return [(tuple(k), a.view(np.uint64).item(), b.view(np.uint64).item())
-            for k, a, b, v in zip(keys, enter, exit_, valid) if v]
-
-
 def _check(s, e, exs=None, exe=None, rv=None, width=32, what=""):
     s, e, exs, exe, rv, ks, ke = padded_case(s, e, exs, exe, rv)
     ref = jax.tree.map(np.asarray, walk_rays_scan(s, e, ks, ke, RES, M, exs, exe, rv))
@@ -58,8 +53,8 @@ def _check(s, e, exs=None, exe=None, rv=None, width=32, what=""):
     assert ok, what + ": a seeded row outside the envelope"
     assert not overflow.any(), what + ": a planned row has more visits than its width"
     for i in range(len(s)):
-        got = [v for r in np.nonzero(ray == i)[0] for v in _visits(keys[r], en[r], ex[r], va[r])]
-        exp = _visits(ref.keys[i], ref.enter[i], ref.exit[i], ref.valid[i])
+        got = [v for r in np.nonzero(ray == i)[0] for v in visit_tuples(keys[r], en[r], ex[r], va[r])]
+        exp = visit_tuples(ref.keys[i], ref.enter[i], ref.exit[i], ref.valid[i])
         assert got == exp, f"{what}: ray {i} visits differ"
     return ray
 

@@ -9,7 +9,8 @@ from ftjax.mapping.params import MapParams
 from ftjax.mapping.visits import visit_slots_needed_np, walk_visits
 from ftjax.mapping.walk import walk_rays_scan
 
-from test_mapping_walk import RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays
+from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays,
+                               visit_tuples)
 
 P = MapParams()
 RES = P.resolution
@@ -17,10 +18,8 @@ M = 64
 
 
 def _visit_rows(keys, enter, exit_, valid):
-    """One ray's valid visits as a sorted list of (key, enter bits, exit bits) tuples."""
-    rows = [(tuple(k), e.view(np.uint64).item(), x.view(np.uint64).item())
-            for k, e, x, v in zip(keys, enter, exit_, valid) if v]
-    return sorted(rows)
+    """One ray's valid visits, sorted (the order-free slots hold them in no particular order)."""
+    return sorted(visit_tuples(keys, enter, exit_, valid))
 
 
 def _check(s, e, exs=None, exe=None, rv=None, m=M, expect_fast=True, what=""):

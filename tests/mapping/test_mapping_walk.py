@@ -186,6 +186,12 @@ def _pad(x, n):
     return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)])
 
 
+def visit_tuples(keys, enter, exit_, valid):
+    """One ray's valid visits in slot order, as (key, enter bits, exit bits) tuples (bit-exact comparisons)."""
+    return [(tuple(k), a.view(np.uint64).item(), b.view(np.uint64).item())
+            for k, a, b, v in zip(keys, enter, exit_, valid) if v]
+
+
 def padded_case(s, e, exs=None, exe=None, rv=None):
     """N_EQ rays (padded by repeating the last) with their flags (defaults: no exclusions, all valid) and keys.
     Returns (s, e, exs, exe, rv, ks, ke)."""
