@@ -69,15 +69,20 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: int, block_capacity: int):
+def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: int, block_capacity: int,
+        cpu_devices: int | None):
+    import ftjax.runtime
+
+    ftjax.runtime.set_cpu_devices(cpu_devices)
     import jax
 
-    import ftjax  # noqa: F401
     from ftjax.mapping import MapParams, integrate, new_map
+    from ftjax.mapping.api import helper_device
 
     rays_all = forest_rays(n_rays, seed)
     lengths = np.linalg.norm(rays_all.samples - rays_all.origins, axis=1)
     out = {"block_capacity": block_capacity, "rays": n_rays, "mean_length_m": float(lengths.mean()), "resolution": 0.1, "device": str(jax.devices()[0]),
+           "walk_device": str(helper_device(jax.devices()[0])),
            "load_average": os.getloadavg(), "results": []}
     for ndt in (False, True):
         params = MapParams(ndt=ndt, ndt_tm=ndt)
@@ -123,8 +128,11 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--block-capacity", type=int, default=65536,
                     help="initial block slots (pre-sized so that the timed run does not recompile for growth)")
+    ap.add_argument("--cpu-devices", type=int, default=None,
+                    help="CPU devices for JAX (default: ftjax.runtime.set_cpu_devices, 2 on a multi-core machine; 1 "
+                         "maps on one device, without the walk on a second one)")
     a = ap.parse_args()
-    res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed, a.block_capacity)
+    res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed, a.block_capacity, a.cpu_devices)
     print(json.dumps(res, indent=1))
 
 

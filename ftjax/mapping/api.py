@@ -63,6 +63,19 @@ NDT_FRACTION = 32             # miss op: room for 1/32 of the slots needing the 
 _NDT_FRACTION_LEARNT: dict = {}
 
 _SEEN_SIGNATURES: set = set()
+USE_HELPER_DEVICE = True
+
+
+def helper_device(main):
+    """The device that walks the rays (`walk_op`, `mark_blocks`, the ray filter) while `main`, the map's device,
+    applies the updates: a second CPU device when JAX has one (`ftjax.runtime.set_cpu_devices`), else None (all
+    on main). XLA:CPU runs one device's ops one after another on one core, so a second device is how the walk
+    of the next op overlaps the scatters of this one; a GPU is parallel by itself, and a second GPU would add a
+    transfer per op, so GPUs use one device. USE_HELPER_DEVICE = False turns it off."""
+    if not USE_HELPER_DEVICE or main.platform != "cpu":
+        return None
+    others = [d for d in jax.local_devices(backend="cpu") if d != main]
+    return others[0] if others else None
 
 
 def _count_compile(stats_acc: dict, *signature) -> None:
@@ -115,7 +128,7 @@ class _Chunk:
     """Host arrays of one chunk of rays after filtering and keying (rows = the chunk's rays, in order; `first`:
     the index of its first ray in the integrate call, for error messages)."""
 
-    def __init__(self, rays: RayBatch, params, first: int = 0):
+    def __init__(self, rays: RayBatch, params, first: int = 0, device=None):
         from .keys import point_to_key_np
 
         n = len(rays)
@@ -123,7 +136,7 @@ class _Chunk:
         o = np.zeros((npad, 3))
         s = np.zeros((npad, 3))
         o[:n], s[:n] = rays.origins, rays.samples
-        start, end, valid, clipped = (np.asarray(a) for a in _filter(o, s, params))
+        start, end, valid, clipped = (np.asarray(a) for a in _filter(*jax.device_put((o, s), device), params))
         self.n = n
         finite = np.all(np.isfinite(rays.origins), axis=1) & np.all(np.isfinite(rays.samples), axis=1)
         self.start, self.end = start[:n], end[:n]
@@ -156,6 +169,21 @@ class _Chunk:
         self.sec_range = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
 
 
+class _Pending:
+    """A chunk's dispatched ops: the batches' op lists, flattened (ops, and ops_batch: the batch of each op);
+    entries[b]: batch b's per-ray sample-voxel entry ranges, filled by its miss ops and read by its hit op (kept
+    across a redo, because the miss ops before a failed op were applied and are not re-run); errs: the error
+    word after each op from op `first` on."""
+
+    def __init__(self, ch: _Chunk, batches: list):
+        self.ch, self.batches = ch, batches
+        self.ops = [op for b in batches for op in b]
+        self.ops_batch = [i for i, b in enumerate(batches) for _ in b]
+        self.entries: dict = {}
+        self.errs: list = []
+        self.first = 0
+
+
 class _Driver:
     def __init__(self, m: VoxelMap, ordering: str, batch_size: int):
         self.m = m
@@ -166,16 +194,25 @@ class _Driver:
         self.layers = m.layers
         self.index = m.index
         self.last_exit = m.last_exit
-        self.grid = None
+        # the device of the map; a second device of the same (CPU) backend, if there is one, walks the rays
+        self.main = next(iter(m.layers.occ.devices()))
+        self.helper = helper_device(self.main)
+        self.grid = None          # the chunk's lookup on the main device
+        self.walk_grid = None     # the same on the device that walks (`walk_op`, `mark_blocks`)
         self.grid_sig = ()
         self.block_coords = None
         self.ndt_fraction = _NDT_FRACTION_LEARNT.get(self.p, NDT_FRACTION)
         self.dense = None
         self.chunk_keys = np.zeros(0, np.int64)
 
+    def to_walker(self, x):
+        """x (an array or a tuple of them) committed to the device that walks: the helper device, if any."""
+        return x if self.helper is None else jax.device_put(x, self.helper)
+
     # ---- allocation -------------------------------------------------------------------------------------
-    def prepare_chunk(self, ch: _Chunk) -> None:
-        """Allocate every block the chunk's rays can touch and build the chunk's block -> slot lookup.
+    def predict_chunk(self, ch: _Chunk):
+        """The blocks every ray of the chunk can touch, and the chunk's lookup box: (DenseGrid or None, unique
+        packed block keys). Reads no map state, so it can run while the previous chunk is being applied.
 
         The blocks come from walking each ray at block resolution (`batched.mark_blocks`), plus the sample and
         secondary-sample blocks. When the box of the chunk's block keys is small enough (`DenseGrid`), the walk
@@ -183,11 +220,18 @@ class _Driver:
         walked keys come back to the host and the lookup is a compressed `LookupGrid`."""
         shift = int(self.p.block_dim).bit_length() - 1
         keys = np.concatenate([ch.ks[ch.valid], ch.ke[ch.valid], ch.sec_key[ch.has_sec]]) >> shift
-        self.chunk_keys = np.zeros(0, np.int64)
-        self.dense = DenseGrid.box(keys.min(axis=0), keys.max(axis=0)) if len(keys) else None
-        self.ensure_blocks(self.predict_blocks(ch) if len(keys) else np.zeros(0, np.int64))
+        if not len(keys):
+            return None, np.zeros(0, np.int64)
+        dense = DenseGrid.box(keys.min(axis=0), keys.max(axis=0))
+        return dense, self.predict_blocks(ch, dense)
 
-    def predict_blocks(self, ch: _Chunk) -> np.ndarray:
+    def use_chunk(self, dense, packed: np.ndarray) -> None:
+        """Allocate the chunk's blocks (`predict_chunk`) and build its block -> slot lookup."""
+        self.chunk_keys = np.zeros(0, np.int64)
+        self.dense = dense
+        self.ensure_blocks(packed)
+
+    def predict_blocks(self, ch: _Chunk, dense) -> np.ndarray:
         """Unique packed keys of the blocks the chunk's walks, samples and secondary samples touch."""
         p = self.p
         shift = int(p.block_dim).bit_length() - 1
@@ -196,19 +240,19 @@ class _Driver:
         extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
         res_b = p.resolution * int(p.block_dim)
         bsteps = visit_slots_needed_np(bks, bke, False)
-        if self.dense is not None:
-            t = self._mark_segmented(ch, idx, bks, bke, bsteps, res_b)
+        if dense is not None:
+            t = self._mark_segmented(ch, dense, idx, bks, bke, bsteps, res_b)
             if t is None:   # outside the order-free envelope (never seen in practice): one row per ray
-                t = self._walk_blocks(ch, idx, bks, bke, bsteps, res_b, None)
-            t[self.dense.cells(extra)] = True
-            return pack_block_coords(self.dense.coords(np.flatnonzero(t)))
-        walked = self._walk_blocks(ch, idx, bks, bke, bsteps, res_b, [])
+                t = self._walk_blocks(ch, dense, idx, bks, bke, bsteps, res_b, None)
+            t[dense.cells(extra)] = True
+            return pack_block_coords(dense.coords(np.flatnonzero(t)))
+        walked = self._walk_blocks(ch, None, idx, bks, bke, bsteps, res_b, [])
         return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
 
-    def _mark_segmented(self, ch, idx, bks, bke, bsteps, res_b):
+    def _mark_segmented(self, ch, dense, idx, bks, bke, bsteps, res_b):
         """Dense-box block marks from segment rows of BLOCK_SEG_SLOTS; None if a call asks for a redo."""
         row, j0 = _segment_rows(bsteps, BLOCK_SEG_SLOTS)
-        touched = np.zeros(self.dense.grid.shape[0], bool)
+        touched = self.to_walker(np.zeros(dense.grid.shape[0], bool))
         redos = []
         for s0 in range(0, len(row), SEG_MAX_ROWS):
             r, j = row[s0:s0 + SEG_MAX_ROWS], j0[s0:s0 + SEG_MAX_ROWS]
@@ -216,19 +260,19 @@ class _Driver:
             _count_compile(self.acc, "mark_blocks", len(pad(r)), BLOCK_SEG_SLOTS, touched.shape[0])
             touched, redo = B.mark_blocks(
                 touched, pad(ch.start[idx[r]]), pad(ch.end[idx[r]]), pad(bks[r]), pad(bke[r]),
-                pad(np.ones(len(r), bool), False), pad(j), self.dense.bmin, self.dense.gdims, res_b,
+                pad(np.ones(len(r), bool), False), pad(j), dense.bmin, dense.gdims, res_b,
                 BLOCK_SEG_SLOTS, self.p.region_dim)
             redos.append(redo)
         if np.any(jax.device_get(redos)):
             return None
         return np.array(touched)
 
-    def _walk_blocks(self, ch, idx, bks, bke, bsteps, res_b, walked):
+    def _walk_blocks(self, ch, dense, idx, bks, bke, bsteps, res_b, walked):
         """Block walk with one row per ray in power-of-two slot buckets (the ordered walk as fallback): marks
         the dense box (walked None; returns the bool grid) or collects packed keys (returns the list)."""
         p = self.p
         bucket = np.maximum(4, 1 << np.ceil(np.log2(np.maximum(bsteps, 1))).astype(np.int64))
-        touched = np.zeros(self.dense.grid.shape[0], bool) if walked is None else None
+        touched = self.to_walker(np.zeros(dense.grid.shape[0], bool)) if walked is None else None
         for mb in np.unique(bucket):
             g = idx[bucket == mb]
             gb = np.nonzero(bucket == mb)[0]
@@ -236,11 +280,11 @@ class _Driver:
             for s0 in range(0, len(g), nmax):
                 rows, brows = g[s0:s0 + nmax], gb[s0:s0 + nmax]
                 pad = _padder(next_pow2(len(rows), 1024))
-                args = (pad(ch.start[rows]), pad(ch.end[rows]), pad(bks[brows]), pad(bke[brows]),
-                        pad(np.ones(len(rows), bool), False))
+                args = self.to_walker((pad(ch.start[rows]), pad(ch.end[rows]), pad(bks[brows]), pad(bke[brows]),
+                                       pad(np.ones(len(rows), bool), False)))
                 if walked is None:
                     _count_compile(self.acc, "mark_blocks", len(args[0]), int(mb), touched.shape[0])
-                    touched, _ = B.mark_blocks(touched, *args, None, self.dense.bmin, self.dense.gdims, res_b,
+                    touched, _ = B.mark_blocks(touched, *args, None, dense.bmin, dense.gdims, res_b,
                                                int(mb), p.region_dim)
                 else:
                     _count_compile(self.acc, "block_walk", len(args[0]), int(mb))
@@ -271,7 +315,9 @@ class _Driver:
             coords = unpack_block_keys(self.chunk_keys)
             args = build_lookup_grid(coords, self.index.lookup(self.chunk_keys)).device_args()
         # np.array: a private copy, so a later in-place update of the host grid cannot reach a queued op
-        self.grid = tuple(jnp.asarray(np.array(a)) for a in args)
+        host = tuple(np.array(a) for a in args)
+        self.grid = jax.device_put(host, self.main)
+        self.walk_grid = self.grid if self.helper is None else jax.device_put(host, self.helper)
         if len(missing) or self.block_coords is None:
             self.block_coords = jnp.asarray(np.array(self.index.coords))
         self.grid_sig = tuple(int(a.shape[0]) for a in args)
@@ -359,13 +405,17 @@ class _Driver:
             pos = np.where(kbeg == 0, rows - op[3], entry.shape[0])   # a ray's first row writes its entry
             pad = _padder(n)
             k = max(MIN_NDT_SLOTS, n * ms // self.ndt_fraction)
-            _count_compile(self.acc, kind, C, n, ms, k, entry.shape[0], self.grid_sig, p)
+            start, end = _soa(pad(ch.start[rows])), _soa(pad(ch.end[rows]))
+            _count_compile(self.acc, "walk_op", n, ms, self.grid_sig, p)
+            walked = B.walk_op(start, end, _soa(pad(ch.ks[rows])), _soa(pad(ch.ke[rows])), pad(ch.valid[rows], False),
+                               pad(ch.clipped[rows], False), pad(axis), pad(kbeg), pad(kend, LAST_ROW),
+                               self.walk_grid, params=p, max_steps=ms)
+            if self.helper is not None:
+                walked = jax.device_put(walked, self.main)
+            _count_compile(self.acc, kind, C, n, ms, k, entry.shape[0], p)
             occ, miss, trav, entry, err = B.miss_op(
-                L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err,
-                _soa(pad(ch.start[rows])), _soa(pad(ch.end[rows])), _soa(pad(ch.ks[rows])), _soa(pad(ch.ke[rows])),
-                pad(ch.valid[rows], False), pad(ch.clipped[rows], False),
-                pad(pos.astype(np.int32), entry.shape[0]), pad(axis), pad(kbeg), pad(kend, LAST_ROW), self.grid,
-                self.block_coords, params=p, max_steps=ms, ndt_slots=k)
+                L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err, *walked, start, end,
+                pad(pos.astype(np.int32), entry.shape[0]), self.block_coords, params=p, ndt_slots=k)
             self.layers = L.replace(occ=occ, miss=miss, trav=trav)
             return err, entry
         if kind == "hit":
@@ -387,6 +437,33 @@ class _Driver:
             pad(ch.intensity[rows]), pad(ch.sec_key[rows]), pad(ch.sec_range[rows]), pad(ch.has_sec[rows], False),
             self.grid, params=p, max_steps=ms)
         return err, entry
+
+    def dispatch(self, pc: "_Pending", i: int) -> "_Pending":
+        """Queue the chunk's ops from op i on, chaining the sticky error word (nothing waits here)."""
+        err = np.int32(0)
+        pc.errs = []
+        for j in range(i, len(pc.ops)):
+            b = pc.ops_batch[j]
+            if b not in pc.entries:
+                pc.entries[b] = np.zeros(next_pow2(len(pc.batches[b][-1][1]), MIN_ROWS))
+            err, pc.entries[b] = self.run_op(pc.ch, pc.ops[j], err, pc.entries[b])
+            pc.errs.append(err)
+        pc.first = i
+        return pc
+
+    def finish(self, pc: "_Pending") -> None:
+        """Wait for the chunk's error words; while an op failed, make it succeed (`fix`) and redo from it (ops
+        before it were applied, ops from it on changed nothing)."""
+        while True:
+            got = np.asarray(jax.device_get(pc.errs))
+            bad = np.nonzero(got)[0]
+            if len(bad) == 0:
+                return
+            first = pc.first + int(bad[0])
+            new_ops = self.fix(pc.ch, pc.ops[first], int(got[bad[0]]))
+            pc.ops[first:first + 1] = new_ops
+            pc.ops_batch[first:first + 1] = [pc.ops_batch[first]] * len(new_ops)
+            self.dispatch(pc, first)
 
     def fix(self, ch: _Chunk, op, bits: int) -> list:
         """Make a failed op succeed on redo. Returns the op(s) that replace it."""
@@ -489,43 +566,28 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
         bar = tqdm(total=n, unit="ray", desc=f"mapping ({ordering})")
     t0 = time.perf_counter()
     chunk = max(CHUNK_RAYS // bs, 1) * bs
+    # A software pipeline over chunks: chunk k+1 is filtered, block-walked and planned (state-free work, on the
+    # walking device) while the main device still applies chunk k; chunk k's error words are read only then.
+    pending = None
     for c0 in range(0, n, chunk):
-        ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p, first=c0)
+        ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p, first=c0, device=drv.helper)
         stats["rays_integrated"] += int(ch.valid.sum())
         stats["rejected_nonfinite"] += ch.n_nonfinite
         stats["rejected_outside"] += ch.n_outside
         stats["clipped"] += ch.n_clipped
         stats["secondary"] += int(ch.has_sec.sum())
-        drv.prepare_chunk(ch)
+        predicted = drv.predict_chunk(ch)
         batches = [drv.plan_batch(ch, b0, b1) for b0, b1 in drv.batch_bounds(ch)]
         stats["batches"] += len(batches)
-        ops = [op for b in batches for op in b]
-        ops_batch = [i for i, b in enumerate(batches) for _ in b]
-        # entry[b]: batch b's per-ray sample-voxel entry ranges, filled by its miss ops and read by its hit op
-        # (kept across a redo, because the miss ops before a failed op were applied and are not re-run)
-        entries: dict = {}
-        i = 0
-        err = np.int32(0)
-        while i < len(ops):
-            errs = []
-            for j in range(i, len(ops)):
-                b = ops_batch[j]
-                if b not in entries:
-                    entries[b] = np.zeros(next_pow2(len(batches[b][-1][1]), MIN_ROWS))
-                err, entries[b] = drv.run_op(ch, ops[j], err, entries[b])
-                errs.append(err)
-            got = np.asarray(jax.device_get(errs))
-            bad = np.nonzero(got)[0]
-            if len(bad) == 0:
-                break
-            first = i + int(bad[0])
-            new_ops = drv.fix(ch, ops[first], int(got[bad[0]]))
-            ops[first:first + 1] = new_ops
-            ops_batch[first:first + 1] = [ops_batch[first]] * len(new_ops)
-            i = first
-            err = np.int32(0)
-        if bar is not None:
-            bar.update(ch.n)
+        if pending is not None:
+            drv.finish(pending)
+            if bar is not None:
+                bar.update(pending.ch.n)
+        drv.use_chunk(*predicted)
+        pending = drv.dispatch(_Pending(ch, batches), 0)
+    drv.finish(pending)
+    if bar is not None:
+        bar.update(pending.ch.n)
     if bar is not None:
         bar.close()
     if ordering == "batched":

@@ -111,43 +111,35 @@ def compact_rows(mask, size: int):
 # ----------------------------------------------------------------------------------------------------------------
 # 1. miss phase
 # ----------------------------------------------------------------------------------------------------------------
-@partial(jax.jit, static_argnames=("params", "max_steps", "ndt_slots"),
-         donate_argnames=("occ", "miss", "trav", "entry"))
-def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key_start, key_end, ray_valid,
-            clipped_end, batch_pos, seg_axis, seg_kbeg, seg_kend, grid, block_coords, params: MapParams,
-            max_steps: int, ndt_slots: int):
-    """Walk one group of segment rows and apply their misses (order-free) against the current state.
+NO_VISIT = -1        # walk_op row code: an empty slot
+MISSING_ROW = -2     # walk_op row code: a visit whose block is not in the chunk's lookup
 
-    occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
-    entry: [H] float64 per batch position, the entry range of each ray's sample voxel (donated, written at
-      batch_pos). err: [] int32 sticky MapError bits.
+
+@partial(jax.jit, static_argnames=("params", "max_steps"))
+def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, seg_axis, seg_kbeg, seg_kend, grid,
+            params: MapParams, max_steps: int):
+    """The state-free half of the miss phase: walk one group of segment rows and look up each visit's layer row.
+
+    It reads no layer, so the driver can run it on a second device while `miss_op` applies the previous group
+    (and it compiles once for every block capacity).
     Rows (`rowwalk.plan_rows_np`; a ray's rows are consecutive, rays in batch order), per-axis arrays first
     (`walk._geometry`'s ax 0): start, end: [3, N] float64 (filtered rays); key_start, key_end: [3, N] int32;
-    ray_valid, clipped_end: [N] bool; batch_pos: [N] int32
-    (H for padding, and for every row of a ray but its first); seg_axis, seg_kbeg, seg_kend: [N] int32, the
-    visits of row i are those of its ray with seg_axis step count in [seg_kbeg, seg_kend); max_steps: the row
-    width W. Seeded rows (seg_kbeg > 0) outside the merge placement's envelope set NEEDS_ORDERED, rows with
-    more than W visits WALK_OVERFLOW.
-    grid: the chunk's lookup (`DenseGrid` or `LookupGrid` device_args()). block_coords: [B_cap, 3] int32 block
-    coordinate of each storage slot.
-    ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
-      samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K.
-    Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
-    later gives the same value); `clamp_occupancy` / the hit op clamp before anything reads a value.
-    Returns (occ, miss, trav, entry, err).
+    ray_valid, clipped_end: [N] bool; seg_axis, seg_kbeg, seg_kend: [N] int32, the visits of row i are those of
+    its ray with seg_axis step count in [seg_kbeg, seg_kend); max_steps: the row width W. grid: the chunk's
+    lookup (`DenseGrid` or `LookupGrid` device_args()).
+    Returns (rows [N, W] int32: the layer row of each visit, in walk order; NO_VISIT for an empty slot,
+    MISSING_ROW for a block not in the lookup; chord [N, W] float32 m: exit - enter range of each visit;
+    entry [N] float64 m: the range at which the row's ray enters its sample voxel; bits [] int32: MapError
+    MISSING_BLOCK, WALK_OVERFLOW (a row with more than W visits), NEEDS_ORDERED (a seeded row outside the merge
+    placement's envelope: redo its ray unseeded)).
     """
-    C = occ.shape[0]
     bd = int(params.block_dim)
-    missing_row = C + 1
-    ndt = params.ndt
 
     def row_and_chord(kx, ky, kz, enter, exit_, valid):
-        # the walk's only per-slot output, so that XLA computes each step once: the layer row (C: no visit,
-        # C + 1: block not in the lookup) in the low 32 bits, the float32 chord in the high 32. The layers are
-        # read after the loop: inside it, a read of a donated layer makes XLA copy the whole layer, and even a
-        # read of `count` made the loop ~25 % slower.
-        rows, found = lookup_rows_xyz(kx, ky, kz, grid, bd, C)
-        word = jnp.where(valid, jnp.where(found, rows, missing_row), C).astype(U32)
+        # the walk's only per-slot output, so that XLA computes each step once: the layer row code in the low
+        # 32 bits, the float32 chord in the high 32
+        rows, found = lookup_rows_xyz(kx, ky, kz, grid, bd, MISSING_ROW)
+        word = lax.bitcast_convert_type(jnp.where(valid, rows, NO_VISIT), U32)
         chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
         return word.astype(jnp.uint64) | (chord.astype(jnp.uint64) << 32)
 
@@ -155,12 +147,51 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
                                            params.resolution, max_steps, params.exclude_origin, ~clipped_end,
                                            ray_valid, params.region_dim, row_and_chord)
     packed = out.T                                  # [N, W]: row-major is ray order, the order of the adds
-    rows = (packed & 0xFFFFFFFF).astype(jnp.int32)
+    rows = lax.bitcast_convert_type((packed & 0xFFFFFFFF).astype(U32), jnp.int32)
     chord = lax.bitcast_convert_type((packed >> 32).astype(U32), F32)
-    bits = jnp.where(jnp.any(rows == missing_row), int(MapError.MISSING_BLOCK), 0)
+    bits = jnp.where(jnp.any(rows == MISSING_ROW), int(MapError.MISSING_BLOCK), 0)
     bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
-    bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED))
+    bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED)).astype(jnp.int32)
+
+    # entry range of the sample voxel: the range at which the walk enters it (the walk excludes the sample voxel
+    # of an unclipped ray), else the start voxel's exit when exclude-origin skipped every visit, else 0 (same
+    # voxel).
+    _, _, t0, dt, _ = _geometry(start, end, key_start, params.resolution, params.region_dim, ax=0)
+    D = jnp.abs(key_end - key_start)
+    E = reduce3(jnp.add, D, ax=0)
+    s, x = int(params.exclude_origin), clipped_end.astype(jnp.int32) ^ 1
+    n_vis = jnp.where(ray_valid, jnp.where(bool(s) & (E == 0), 1 - x, E + 1 - s - x), 0)
+    fallback = jnp.where(E == 0, 0.0, _start_exit(start, end, key_start, params, ax=0))
+    entry = jnp.where(n_vis > 0, end_enter_range(t0, dt, D, ax=0), fallback)
+    return rows, chord, entry, bits
+
+
+@partial(jax.jit, static_argnames=("params", "ndt_slots"), donate_argnames=("occ", "miss", "trav", "entry"))
+def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, rows, chord, row_entry, walk_bits, start, end,
+            batch_pos, block_coords, params: MapParams, ndt_slots: int):
+    """Apply one group of segment rows' misses (order-free) against the current state (`walk_op` walked them).
+
+    occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
+    entry: [H] float64 per batch position, the entry range of each ray's sample voxel (donated, written at
+      batch_pos). err: [] int32 sticky MapError bits.
+    rows, chord, row_entry, walk_bits: `walk_op`'s outputs for the N rows; start, end: [3, N] float64 (the rows'
+    rays, as given to walk_op); batch_pos: [N] int32 (H for padding, and for every row of a ray but its first).
+    block_coords: [B_cap, 3] int32 block coordinate of each storage slot.
+    ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
+      samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K.
+    Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
+    later gives the same value); `clamp_occupancy` / the hit op clamp before anything reads a value.
+    Returns (occ, miss, trav, entry, err).
+    """
+    C = occ.shape[0]
+    W = rows.shape[1]
+    bd = int(params.block_dim)
+    ndt = params.ndt
+    bits = walk_bits
+    rows = jnp.where(rows >= 0, rows, C)            # C: no visit (dropped by every scatter)
     g = jnp.minimum(rows, C - 1)
+    # layers are read only here, after the walk: inside its loop, a read of a donated layer makes XLA copy the
+    # whole layer, and even a read of `count` made the loop ~25 % slower
     if not ndt:
         need = jnp.zeros(rows.shape, bool)
     elif params.sample_threshold >= 1:
@@ -176,7 +207,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
         bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
         ic = jnp.minimum(idx, need.size - 1)
         gk = rows.ravel()[ic]
-        ray = ic // max_steps
+        ray = ic // W
         keys = rows_to_keys(gk, block_coords, bd, jnp)
         mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
         d_k, m_k = rules.miss_increment(occ[gk], cov[gk], mean_pos, count[gk], start[:, ray].T,
@@ -202,19 +233,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, start, end, key
         miss = miss.at[plain].apply(lambda v: v + one, mode="drop")
     if params.traversal:
         trav = trav.at[jnp.where(visit, rows, C)].add(chord, mode="drop")
-
-    # entry range of the sample voxel: the range at which the walk enters it (the walk excludes the sample voxel
-    # of an unclipped ray), else the start voxel's exit when exclude-origin skipped every visit, else 0 (same
-    # voxel).
-    _, _, t0, dt, _ = _geometry(start, end, key_start, params.resolution, params.region_dim, ax=0)
-    D = jnp.abs(key_end - key_start)
-    E = reduce3(jnp.add, D, ax=0)
-    s, x = int(params.exclude_origin), clipped_end.astype(jnp.int32) ^ 1
-    n_vis = jnp.where(ray_valid, jnp.where(bool(s) & (E == 0), 1 - x, E + 1 - s - x), 0)
-    same = E == 0
-    fallback = jnp.where(same, 0.0, _start_exit(start, end, key_start, params, ax=0))
-    ent = jnp.where(n_vis > 0, end_enter_range(t0, dt, D, ax=0), fallback)
-    entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(ent, mode="drop")
+    entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(row_entry, mode="drop")
     return occ, miss, trav, entry, err_out
 
 

@@ -138,6 +138,25 @@ def test_block_capacity_growth_gives_identical_maps():
     _same_maps(ample, small)
 
 
+def test_walks_on_a_second_device_give_the_same_map(monkeypatch):
+    # tests/conftest.py gives JAX two CPU devices, as the CLI does: the walks run on the second one and chunk k+1
+    # is prepared while chunk k is applied. One device (the path a GPU takes) must give the identical map, across
+    # several pipelined chunks and block capacity doublings.
+    import jax
+
+    main = jax.devices()[0]
+    assert api.helper_device(main) is not None, "tests/conftest.py should have set two CPU devices"
+    monkeypatch.setattr(api, "CHUNK_RAYS", 512)
+    rays = scene_rays(1500, seed=6, spread=2.5, length=(0.4, 3.0))
+    two = integrate(new_map(P_NDT, block_capacity=1), rays, "batched", batch_size=256)
+    monkeypatch.setattr(api, "USE_HELPER_DEVICE", False)
+    assert api.helper_device(main) is None
+    one = integrate(new_map(P_NDT, block_capacity=1), rays, "batched", batch_size=256)
+    assert two.stats.block_growths >= 1 and two.stats.batches == one.stats.batches >= 6
+    assert two.layers.occ.devices() == {main}
+    _same_maps(one, two)
+
+
 def _grouped_plan(self, ch, b0, b1):
     """The batch's misses as one-row-per-ray ops (the fallback layout) instead of segment rows."""
     rows = np.arange(b0, b1)
@@ -204,7 +223,7 @@ def test_unpredicted_block_is_allocated_and_redone(monkeypatch, ordering):
     rays = RayBatch(o, s, np.ones(3, np.float32), np.zeros(3, np.uint8))
     ref = integrate(new_map(P_NDT), rays, ordering)
     orig = api._Driver.predict_blocks
-    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, ch: orig(self, ch)[:1])
+    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, ch, dense: orig(self, ch, dense)[:1])
     got = integrate(new_map(P_NDT), rays, ordering)
     assert got.stats.redos > 0
     assert got.num_blocks == ref.num_blocks
