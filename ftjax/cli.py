@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _enable_compilation_cache() -> None:
     """Keep XLA compilations across `ftjax` runs (seconds each on a laptop CPU). FTJAX_CACHE_DIR moves the cache;
-    FTJAX_CACHE_DIR=off disables it. Only the CLI does this (and `ftjax.runtime.set_cpu_devices`): importing
+    FTJAX_CACHE_DIR=off disables it. Only the CLI does this (and `ftjax.runtime.configure_cpu`): importing
     ftjax never changes global JAX settings beyond float64 support."""
     where = os.environ.get("FTJAX_CACHE_DIR", str(Path.home() / ".cache" / "ftjax" / "jax"))
     if where.lower() in ("", "0", "off", "none"):
@@ -47,9 +47,9 @@ def _enable_compilation_cache() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ftjax.runtime import set_cpu_devices
+    from ftjax.runtime import configure_cpu
 
-    set_cpu_devices()          # a second CPU device walks the rays while the first updates the map
+    configure_cpu()          # a second CPU device walks the rays while the first updates the map
     _enable_compilation_cache()
     try:
         return int(args.func(args) or 0)

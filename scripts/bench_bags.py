@@ -30,7 +30,7 @@ from ftjax.io.bag_source import BagSource
 from ftjax.io.bags import POINTCLOUD2, open_bag
 from ftjax.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2
 
-ftjax.runtime.set_cpu_devices()    # as the CLI: the walks run on a second CPU device
+ftjax.runtime.configure_cpu()    # as the CLI: the walks run on a second CPU device
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_bags"
 REAL_BAGS = {

@@ -4,7 +4,9 @@ Forest-like rays: a sensor moving along a path at 0.7 m height, rays to the grou
 (vertical cylinders) and to random vegetation points, with log-normal lengths of mean ~7.5 m at 0.1 m voxels.
 For each configuration (occupancy-only = ndt False, full NDT-TM) and ordering, the map is integrated once to
 compile (warm-up on the same rays) and then timed on a fresh map (pre-sized: --block-capacity, allocated before
-the clock starts).
+the clock starts): --repeat times for `batched` (rays_per_s from the fastest run, rays_per_s_median beside it:
+this machine's speed drifts by up to ±20 % within minutes), once for `exact`. JAX gets two CPU devices
+(`ftjax.runtime.configure_cpu`, as the CLI) unless --cpu-devices says otherwise.
 
     python scripts/bench_mapping.py --rays 300000 --orderings batched,exact --exact-rays 20000
 """
@@ -70,10 +72,10 @@ def _rss_mib() -> float:
 
 
 def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: int, block_capacity: int,
-        cpu_devices: int | None):
+        cpu_devices: int | None, repeat: int):
     import ftjax.runtime
 
-    ftjax.runtime.set_cpu_devices(cpu_devices)
+    ftjax.runtime.configure_cpu(cpu_devices)
     import jax
 
     from ftjax.mapping import MapParams, integrate, new_map
@@ -96,15 +98,21 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
             t_first = time.perf_counter() - t0
             compiles = m.stats.compiles
             del m
-            # the pre-sized map is allocated (and its pages touched) before the clock starts
-            m0 = new_map(params, block_capacity)
-            jax.block_until_ready(m0.layers)
-            t0 = time.perf_counter()
-            m = integrate(m0, rays, ordering=ordering, batch_size=batch_size)
-            jax.block_until_ready(m.layers.occ)
-            t = time.perf_counter() - t0
+            times = []
+            for _ in range(repeat if ordering == "batched" else 1):
+                # the pre-sized map is allocated (and its pages touched) before the clock starts
+                m0 = new_map(params, block_capacity)
+                jax.block_until_ready(m0.layers)
+                t0 = time.perf_counter()
+                m = integrate(m0, rays, ordering=ordering, batch_size=batch_size)
+                jax.block_until_ready(m.layers.occ)
+                times.append(time.perf_counter() - t0)
+                if len(times) < repeat:
+                    del m
+            t = min(times)
             rec = {"config": "ndt_tm" if ndt else "occupancy", "ordering": ordering, "rays": n,
-                   "seconds": t, "rays_per_s": n / t, "warmup_seconds_incl_compile": t_first,
+                   "seconds": t, "rays_per_s": n / t, "rays_per_s_median": n / float(np.median(times)),
+                   "timed_runs": len(times), "warmup_seconds_incl_compile": t_first,
                    "compiles_warmup": compiles, "compiles_timed_run": m.stats.compiles,
                    "blocks": m.num_blocks, "block_growths": m.stats.block_growths, "redos": m.stats.redos,
                    "peak_rss_mib": _rss_mib()}
@@ -129,10 +137,13 @@ def main():
     ap.add_argument("--block-capacity", type=int, default=65536,
                     help="initial block slots (pre-sized so that the timed run does not recompile for growth)")
     ap.add_argument("--cpu-devices", type=int, default=None,
-                    help="CPU devices for JAX (default: ftjax.runtime.set_cpu_devices, 2 on a multi-core machine; 1 "
+                    help="CPU devices for JAX (default: ftjax.runtime.configure_cpu, 2 on a multi-core machine; 1 "
                          "maps on one device, without the walk on a second one)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="timed runs of the batched ordering (rays_per_s: the fastest; this machine's speed drifts)")
     a = ap.parse_args()
-    res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed, a.block_capacity, a.cpu_devices)
+    res = run(a.rays, a.orderings.split(","), a.exact_rays, a.batch_size, a.seed, a.block_capacity, a.cpu_devices,
+              a.repeat)
     print(json.dumps(res, indent=1))
 
 

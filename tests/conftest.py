@@ -11,7 +11,7 @@ import ftjax.runtime
 
 # the CLI's JAX set-up: two CPU devices, so the mapper's walks run on the second (the one-device path, which a GPU
 # takes, is compared with it in tests/mapping/test_mapping_batched.py)
-ftjax.runtime.set_cpu_devices(2)
+ftjax.runtime.configure_cpu(2)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

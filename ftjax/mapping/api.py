@@ -68,7 +68,7 @@ USE_HELPER_DEVICE = True
 
 def helper_device(main):
     """The device that walks the rays (`walk_op`, `mark_blocks`, the ray filter) while `main`, the map's device,
-    applies the updates: a second CPU device when JAX has one (`ftjax.runtime.set_cpu_devices`), else None (all
+    applies the updates: a second CPU device when JAX has one (`ftjax.runtime.configure_cpu`), else None (all
     on main). XLA:CPU runs one device's ops one after another on one core, so a second device is how the walk
     of the next op overlaps the scatters of this one; a GPU is parallel by itself, and a second GPU would add a
     transfer per op, so GPUs use one device. USE_HELPER_DEVICE = False turns it off."""
