@@ -367,8 +367,10 @@ def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry,
     return L.replace(occ=occ, **out)
 
 
-def _secondaries(L: Layers, ok, rows_s, has_sec, rng) -> Layers:
-    C = L.occ.shape[0]
+def _secondaries(sec, ok, rows_s, has_sec, rng):
+    """sec: the (sec_m2, sec_range_q, sec_count) layers; returns them updated."""
+    sec_m2, sec_range_q, sec_count = sec
+    C = sec_m2.shape[0]
     skey = jnp.where(has_sec & ok, rows_s, C)
     order = jnp.argsort(skey, stable=True)
     sk = skey[order]
@@ -376,10 +378,10 @@ def _secondaries(L: Layers, ok, rows_s, has_sec, rng) -> Layers:
     _, last, seg_start, k = _segments(sk, active)
     r = jnp.minimum(sk, C - 1)
     rr = jnp.minimum(rng[order], (65535 - 1) / 1000.0)
-    n0 = L.sec_count[r].astype(F64)
-    q0 = L.sec_range_q[r]
+    n0 = sec_count[r].astype(F64)
+    q0 = sec_range_q[r]
     mean0 = fdiv(q0.astype(F64), 1000.0)
-    m20 = L.sec_m2[r]
+    m20 = sec_m2[r]
     later = k > 0
     nk = n0 + k.astype(F64)
     inv = fdiv(1.0, jnp.maximum(nk, 1.0))
@@ -392,9 +394,8 @@ def _secondaries(L: Layers, ok, rows_s, has_sec, rng) -> Layers:
     c_prior = jnp.where(later, nk, n0).astype(U32)
     m2, q, cnt = rules.secondary_add(m2_k, q_prior, c_prior, rr)
     lrow = jnp.where(last, sk, C)
-    return L.replace(sec_m2=L.sec_m2.at[lrow].set(m2, mode="drop"),
-                     sec_range_q=L.sec_range_q.at[lrow].set(q, mode="drop"),
-                     sec_count=L.sec_count.at[lrow].set(cnt, mode="drop"))
+    return (sec_m2.at[lrow].set(m2, mode="drop"), sec_range_q.at[lrow].set(q, mode="drop"),
+            sec_count.at[lrow].set(cnt, mode="drop"))
 
 
 @partial(jax.jit, static_argnames=("params",), donate_argnames=("layers",))
@@ -414,7 +415,11 @@ def hit_op(layers: Layers, err, start, end, key_end, has_hit, intensity, entry, 
     ok = err_out == 0
     layers = _hits(layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry, params)
     if params.secondary:
-        layers = _secondaries(layers, ok, rows_s, has_sec, sec_range)
+        # single-return sensors have no secondary samples: skip the sort and the ~40 kernels at run time
+        sec = (layers.sec_m2, layers.sec_range_q, layers.sec_count)
+        sec = lax.cond(jnp.any(has_sec & ok), lambda L: _secondaries(L, ok, rows_s, has_sec, sec_range),
+                       lambda L: L, sec)
+        layers = layers.replace(sec_m2=sec[0], sec_range_q=sec[1], sec_count=sec[2])
     return layers, err_out
 
 
