@@ -57,7 +57,7 @@ MIN_ROWS = 256
 MIN_VISITS = 1 << 14          # a miss op has at least max(8, MIN_VISITS // M) rows (the long-ray tail is small)
 MIN_NDT_SLOTS = 256
 NDT_FRACTION = 32             # miss op: room for 1/32 of the slots needing the NDT likelihood (forest rays: <1%;
-                              # on overflow the driver redoes the op with 8x the room and keeps it)
+                              # on overflow the driver redoes the op with 4x the room and keeps it)
 # the room each parameter set needed so far in this process: a streamed drive calls integrate once per chunk of
 # rays, and relearning the room (a redo, and a compile of the new shape) on every call would cost seconds
 _NDT_FRACTION_LEARNT: dict = {}
@@ -170,16 +170,12 @@ class _Chunk:
 
 
 class _Pending:
-    """A chunk's dispatched ops: the batches' op lists, flattened (ops, and ops_batch: the batch of each op);
-    entries[b]: batch b's per-ray sample-voxel entry ranges, filled by its miss ops and read by its hit op (kept
-    across a redo, because the miss ops before a failed op were applied and are not re-run); errs: the error
-    word after each op from op `first` on."""
+    """A chunk's dispatched ops (its batches' op lists, flattened) and the error word after each op from op
+    `first` on."""
 
     def __init__(self, ch: _Chunk, batches: list):
-        self.ch, self.batches = ch, batches
+        self.ch = ch
         self.ops = [op for b in batches for op in b]
-        self.ops_batch = [i for i, b in enumerate(batches) for _ in b]
-        self.entries: dict = {}
         self.errs: list = []
         self.first = 0
 
@@ -358,14 +354,14 @@ class _Driver:
             ms = next_pow2(int(ch.steps[rows].max(initial=1)), MIN_STEPS)
             return [("exact", rows, ms)]
         vrows = rows[ch.valid[rows]]
-        ops = self.plan_segments(ch, vrows, b0) if len(vrows) else []
-        ops.append(("hit", rows, 0, b0))
+        ops = self.plan_segments(ch, vrows) if len(vrows) else []
+        ops.append(("hit", rows, 0))
         return ops
 
-    def plan_segments(self, ch: _Chunk, vrows: np.ndarray, b0: int) -> list:
+    def plan_segments(self, ch: _Chunk, vrows: np.ndarray) -> list:
         """Miss ops of segment rows (`rowwalk.plan_rows_np`: each ray cut into rows of at most SEG_SLOTS visits,
         one static width for every ray length), split at ray boundaries into ops of at most SEG_MAX_ROWS rows.
-        op = ("seg", row -> chunk ray, SEG_SLOTS, b0, (axis, kbeg, kend) per row)."""
+        op = ("seg", row -> chunk ray, SEG_SLOTS, (axis, kbeg, kend) per row)."""
         ray, axis, kbeg, kend = plan_rows_np(ch.ks[vrows], ch.ke[vrows], SEG_SLOTS)
         nrows = np.bincount(ray, minlength=len(vrows))
         ops = []
@@ -375,11 +371,11 @@ class _Driver:
             cum = np.cumsum(nrows[start:])
             stop = start + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
             r1 = r0 + int(cum[stop - start - 1])
-            ops.append(("seg", vrows[ray[r0:r1]], SEG_SLOTS, b0, (axis[r0:r1], kbeg[r0:r1], kend[r0:r1])))
+            ops.append(("seg", vrows[ray[r0:r1]], SEG_SLOTS, (axis[r0:r1], kbeg[r0:r1], kend[r0:r1])))
             start, r0 = stop, r1
         return ops
 
-    def plan_grouped(self, ch: _Chunk, vrows: np.ndarray, b0: int) -> list:
+    def plan_grouped(self, ch: _Chunk, vrows: np.ndarray) -> list:
         """Miss ops with one row per ray, grouped by power-of-two slot buckets: unseeded rows, i.e. the ordered
         walk, for rays the segment rows cannot take (outside the seed's envelope, or a row overflow)."""
         ops = []
@@ -390,19 +386,18 @@ class _Driver:
             for s0 in range(0, len(g), nmax):
                 rows = g[s0:s0 + nmax]
                 zero = np.zeros(len(rows), np.int32)
-                ops.append(("miss", rows, int(mb), b0, (zero, zero, np.full(len(rows), LAST_ROW, np.int32))))
+                ops.append(("miss", rows, int(mb), (zero, zero, np.full(len(rows), LAST_ROW, np.int32))))
         return ops
 
     # ---- op execution -------------------------------------------------------------------------------------
-    def run_op(self, ch: _Chunk, op, err, entry):
+    def run_op(self, ch: _Chunk, op, err):
         kind, rows, ms = op[0], op[1], op[2]
         L = self.layers
         C = L.occ.shape[0]
         p = self.p
         if kind in ("miss", "seg"):
             n = _seg_rows(len(rows)) if kind == "seg" else next_pow2(len(rows), max(8, MIN_VISITS // ms))
-            axis, kbeg, kend = op[4]
-            pos = np.where(kbeg == 0, rows - op[3], entry.shape[0])   # a ray's first row writes its entry
+            axis, kbeg, kend = op[3]
             pad = _padder(n)
             k = max(MIN_NDT_SLOTS, n * ms // self.ndt_fraction)
             start, end = _soa(pad(ch.start[rows])), _soa(pad(ch.end[rows]))
@@ -412,21 +407,20 @@ class _Driver:
                                self.walk_grid, params=p, max_steps=ms)
             if self.helper is not None:
                 walked = jax.device_put(walked, self.main)
-            _count_compile(self.acc, kind, C, n, ms, k, entry.shape[0], p)
-            occ, miss, trav, entry, err = B.miss_op(
-                L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, entry, err, *walked, start, end,
-                pad(pos.astype(np.int32), entry.shape[0]), self.block_coords, params=p, ndt_slots=k)
+            _count_compile(self.acc, kind, C, n, ms, k, p)
+            occ, miss, trav, err = B.miss_op(L.occ, L.miss, L.trav, L.count, L.cov, L.mean_coord, err, *walked,
+                                             start, end, self.block_coords, params=p, ndt_slots=k)
             self.layers = L.replace(occ=occ, miss=miss, trav=trav)
-            return err, entry
+            return err
         if kind == "hit":
-            h = entry.shape[0]
+            h = next_pow2(len(rows), MIN_ROWS)
             pad = _padder(h)
             _count_compile(self.acc, "hit_op", C, h, self.grid_sig, p)
             self.layers, err = B.hit_op(
-                L, err, pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ke[rows]), pad(ch.has_hit[rows], False),
-                pad(ch.intensity[rows]), entry, pad(ch.sec_key[rows]), pad(ch.sec_range[rows]),
-                pad(ch.has_sec[rows], False), self.grid, params=p)
-            return err, entry
+                L, err, pad(ch.start[rows]), pad(ch.end[rows]), pad(ch.ks[rows]), pad(ch.ke[rows]),
+                pad(ch.has_hit[rows], False), pad(ch.intensity[rows]), pad(ch.sec_key[rows]),
+                pad(ch.sec_range[rows]), pad(ch.has_sec[rows], False), self.grid, params=p)
+            return err
         # exact
         n = next_pow2(len(rows), MIN_ROWS)
         pad = _padder(n)
@@ -436,17 +430,14 @@ class _Driver:
             pad(ch.valid[rows], False), pad(ch.clipped[rows], False), pad(ch.has_hit[rows], False),
             pad(ch.intensity[rows]), pad(ch.sec_key[rows]), pad(ch.sec_range[rows]), pad(ch.has_sec[rows], False),
             self.grid, params=p, max_steps=ms)
-        return err, entry
+        return err
 
     def dispatch(self, pc: "_Pending", i: int) -> "_Pending":
         """Queue the chunk's ops from op i on, chaining the sticky error word (nothing waits here)."""
         err = np.int32(0)
         pc.errs = []
-        for j in range(i, len(pc.ops)):
-            b = pc.ops_batch[j]
-            if b not in pc.entries:
-                pc.entries[b] = np.zeros(next_pow2(len(pc.batches[b][-1][1]), MIN_ROWS))
-            err, pc.entries[b] = self.run_op(pc.ch, pc.ops[j], err, pc.entries[b])
+        for op in pc.ops[i:]:
+            err = self.run_op(pc.ch, op, err)
             pc.errs.append(err)
         pc.first = i
         return pc
@@ -462,7 +453,6 @@ class _Driver:
             first = pc.first + int(bad[0])
             new_ops = self.fix(pc.ch, pc.ops[first], int(got[bad[0]]))
             pc.ops[first:first + 1] = new_ops
-            pc.ops_batch[first:first + 1] = [pc.ops_batch[first]] * len(new_ops)
             self.dispatch(pc, first)
 
     def fix(self, ch: _Chunk, op, bits: int) -> list:
@@ -472,9 +462,9 @@ class _Driver:
         self.acc["redos"] = self.acc.get("redos", 0) + 1
         if kind == "seg" and bits & (B.MapError.NEEDS_ORDERED | B.MapError.WALK_OVERFLOW):
             log.info("segment rows outside the seed's envelope or over their width; redoing their rays unseeded")
-            return self.plan_grouped(ch, np.unique(rows), op[3])
+            return self.plan_grouped(ch, np.unique(rows))
         if bits & B.MapError.NDT_OVERFLOW:
-            new = max(1, self.ndt_fraction // 8)
+            new = max(1, self.ndt_fraction // 4)
             log.info("NDT visit capacity 1/%d of the slots overflowed; redoing with 1/%d", self.ndt_fraction, new)
             self.ndt_fraction = _NDT_FRACTION_LEARNT[p] = new
             return [op]

@@ -129,7 +129,7 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, seg_axis, se
     lookup (`DenseGrid` or `LookupGrid` device_args()).
     Returns (rows [N, W] int32: the layer row of each visit, in walk order; NO_VISIT for an empty slot,
     MISSING_ROW for a block not in the lookup; chord [N, W] float32 m: exit - enter range of each visit;
-    entry [N] float64 m: the range at which the row's ray enters its sample voxel; bits [] int32: MapError
+    bits [] int32: MapError
     MISSING_BLOCK, WALK_OVERFLOW (a row with more than W visits), NEEDS_ORDERED (a seeded row outside the merge
     placement's envelope: redo its ray unseeded)).
     """
@@ -153,35 +153,24 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, seg_axis, se
     bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
     bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED)).astype(jnp.int32)
 
-    # entry range of the sample voxel: the range at which the walk enters it (the walk excludes the sample voxel
-    # of an unclipped ray), else the start voxel's exit when exclude-origin skipped every visit, else 0 (same
-    # voxel).
-    _, _, t0, dt, _ = _geometry(start, end, key_start, params.resolution, params.region_dim, ax=0)
-    D = jnp.abs(key_end - key_start)
-    E = reduce3(jnp.add, D, ax=0)
-    s, x = int(params.exclude_origin), clipped_end.astype(jnp.int32) ^ 1
-    n_vis = jnp.where(ray_valid, jnp.where(bool(s) & (E == 0), 1 - x, E + 1 - s - x), 0)
-    fallback = jnp.where(E == 0, 0.0, _start_exit(start, end, key_start, params, ax=0))
-    entry = jnp.where(n_vis > 0, end_enter_range(t0, dt, D, ax=0), fallback)
-    return rows, chord, entry, bits
+    return rows, chord, bits
 
 
-@partial(jax.jit, static_argnames=("params", "ndt_slots"), donate_argnames=("occ", "miss", "trav", "entry"))
-def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, rows, chord, row_entry, walk_bits, start, end,
-            batch_pos, block_coords, params: MapParams, ndt_slots: int):
+@partial(jax.jit, static_argnames=("params", "ndt_slots"), donate_argnames=("occ", "miss", "trav"))
+def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits, start, end, block_coords,
+            params: MapParams, ndt_slots: int):
     """Apply one group of segment rows' misses (order-free) against the current state (`walk_op` walked them).
 
     occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
-    entry: [H] float64 per batch position, the entry range of each ray's sample voxel (donated, written at
-      batch_pos). err: [] int32 sticky MapError bits.
-    rows, chord, row_entry, walk_bits: `walk_op`'s outputs for the N rows; start, end: [3, N] float64 (the rows'
-    rays, as given to walk_op); batch_pos: [N] int32 (H for padding, and for every row of a ray but its first).
+    err: [] int32 sticky MapError bits.
+    rows, chord, walk_bits: `walk_op`'s outputs for the N rows; start, end: [3, N] float64 (the rows' rays, as
+    given to walk_op).
     block_coords: [B_cap, 3] int32 block coordinate of each storage slot.
     ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
       samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K.
     Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
     later gives the same value); `clamp_occupancy` / the hit op clamp before anything reads a value.
-    Returns (occ, miss, trav, entry, err).
+    Returns (occ, miss, trav, err).
     """
     C = occ.shape[0]
     W = rows.shape[1]
@@ -202,7 +191,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, rows, chord, ro
     if ndt:
         # the few visits that need the NDT likelihood: rows with any first, then their slots
         # (forest rays: ~1 % of the slots, in ~15 % of the rows; the row room is half the slot room, at most
-        # every row, so that the driver's 8x growth on overflow grows both)
+        # every row, so that the driver's 4x growth on overflow grows both)
         idx, n_need = compact_two_level(need, ndt_slots, min(need.shape[0], max(64, ndt_slots // 2)))
         bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
         ic = jnp.minimum(idx, need.size - 1)
@@ -233,8 +222,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, entry, err, rows, chord, ro
         miss = miss.at[plain].apply(lambda v: v + one, mode="drop")
     if params.traversal:
         trav = trav.at[jnp.where(visit, rows, C)].add(chord, mode="drop")
-    entry = entry.at[jnp.where(ok, batch_pos, entry.shape[0])].set(row_entry, mode="drop")
-    return occ, miss, trav, entry, err_out
+    return occ, miss, trav, err_out
 
 
 def compact_two_level(mask, size: int, row_size: int):
@@ -278,6 +266,18 @@ def _outer6(d):
     """d [..., 3] -> d dᵀ packed (P00, P10, P11, P20, P21, P22)."""
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     return jnp.stack([x * x, y * x, y * y, z * x, z * y, z * z], axis=-1)
+
+
+def _sample_entry(start, end, key_start, key_end, params: MapParams):
+    """[H] float64 m: the range at which a ray (that ends in a sample) enters its sample voxel, i.e. the exit of
+    its walk's last visit (the walk excludes the sample voxel); the start voxel's exit when exclude-origin
+    skipped every visit (a ray to the next voxel); 0 when start and sample share a voxel. [H, 3] inputs."""
+    _, _, t0, dt, _ = _geometry(start, end, key_start, params.resolution, params.region_dim)
+    D = jnp.abs(key_end - key_start)
+    E = reduce3(jnp.add, D, -1)
+    walked = E > int(params.exclude_origin)
+    fallback = jnp.where(E == 0, 0.0, _start_exit(start, end, key_start, params))
+    return jnp.where(walked, end_enter_range(t0, dt, D), fallback)
 
 
 def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry, params: MapParams) -> Layers:
@@ -399,11 +399,11 @@ def _secondaries(sec, ok, rows_s, has_sec, rng):
 
 
 @partial(jax.jit, static_argnames=("params",), donate_argnames=("layers",))
-def hit_op(layers: Layers, err, start, end, key_end, has_hit, intensity, entry, sec_key, sec_range, has_sec, grid,
+def hit_op(layers: Layers, err, start, end, key_start, key_end, has_hit, intensity, sec_key, sec_range, has_sec, grid,
            params: MapParams):
     """All hits (and secondary samples) of one batch, grouped by voxel. Shapes: [H] rows in batch (ray) order:
     start, end [H, 3] float64; key_end, sec_key [H, 3] int32; has_hit, has_sec [H] bool; intensity [H] float32;
-    entry [H] float64 (from miss_op); sec_range [H] float64. Returns (layers, err)."""
+    key_start [H, 3] int32; sec_range [H] float64. Returns (layers, err)."""
     C = layers.occ.shape[0]
     bd = int(params.block_dim)
     rows_h, found_h = lookup_rows(key_end, grid, bd, C)
@@ -413,7 +413,8 @@ def hit_op(layers: Layers, err, start, end, key_end, has_hit, intensity, entry, 
         bad = bad | jnp.any(has_sec & ~found_s)
     err_out = (err | jnp.where(bad, int(MapError.MISSING_BLOCK), 0)).astype(jnp.int32)
     ok = err_out == 0
-    layers = _hits(layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry, params)
+    layers = _hits(layers, ok, rows_h, has_hit, start, end, key_end, intensity,
+                   _sample_entry(start, end, key_start, key_end, params), params)
     if params.secondary:
         # single-return sensors have no secondary samples: skip the sort and the ~40 kernels at run time
         sec = (layers.sec_m2, layers.sec_range_q, layers.sec_count)

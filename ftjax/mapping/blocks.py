@@ -215,10 +215,11 @@ class DenseGrid:
         return (self.grid, self.bmin, self.gdims)
 
     @staticmethod
-    def box(block_lo: np.ndarray, block_hi: np.ndarray, grid_min: int = 1 << 18) -> "DenseGrid | None":
+    def box(block_lo: np.ndarray, block_hi: np.ndarray, grid_min: int = 1 << 20) -> "DenseGrid | None":
         """An all -1 grid over [block_lo, block_hi] (inclusive), or None when it would exceed DENSE_GRID_MAX.
-        The array has a power-of-two length of at least grid_min (1 MiB of int32): a drive's chunks then share
-        one or two sizes, and every size is another compile of the update ops."""
+        The array has a power-of-two length of at least grid_min (4 MiB of int32): a drive's chunks then share
+        one size (a simulated forest drive's 32k-ray chunks need 2^19 to 2^20 cells), and every size is another
+        compile of the update ops."""
         lo = np.asarray(block_lo, np.int64)
         dims = np.asarray(block_hi, np.int64) - lo + 1
         cells = int(np.prod(dims))

@@ -161,7 +161,7 @@ def _grouped_plan(self, ch, b0, b1):
     """The batch's misses as one-row-per-ray ops (the fallback layout) instead of segment rows."""
     rows = np.arange(b0, b1)
     vrows = rows[ch.valid[rows]]
-    return self.plan_grouped(ch, vrows, b0) + [("hit", rows, 0, b0)]
+    return self.plan_grouped(ch, vrows) + [("hit", rows, 0)]
 
 
 def test_grouped_layout_equals_segment_rows(monkeypatch):
@@ -254,10 +254,10 @@ def test_segment_plan_covers_every_ray_once_and_splits_at_ray_boundaries(monkeyp
         ke[7] = ks[7] + 64 * api.SEG_SLOTS * 2             # one ray longer than an op: an op of its own
 
     vrows = np.union1d(rng.choice(500, 400, replace=False), [7])
-    ops = api._Driver.plan_segments(None, Ch, vrows, b0=0)
+    ops = api._Driver.plan_segments(None, Ch, vrows)
     assert any(len(op[1]) > 64 for op in ops) and len(ops) > 10
     seen = []
-    for kind, row_ray, width, b0, (axis, kbeg, kend) in ops:
+    for kind, row_ray, width, (axis, kbeg, kend) in ops:
         assert kind == "seg" and width == api.SEG_SLOTS
         assert len(row_ray) <= 64 or len(np.unique(row_ray)) == 1
         assert len(axis) == len(kbeg) == len(kend) == len(row_ray)
