@@ -16,6 +16,8 @@ for a tiny scene that runs in about a minute; unset it for a 20 s drive through 
     ("code", """import os, time
 import numpy as np
 import ftjax
+import ftjax.runtime
+ftjax.runtime.configure_cpu()   # before any JAX operation: a second CPU device walks the rays while the map updates
 from ftjax import sim
 from ftjax.mapping import MapParams, new_map, integrate, voxel_table, local_window
 from ftjax.features import extract_features, feature_set

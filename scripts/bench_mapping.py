@@ -99,7 +99,8 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
             compiles = m.stats.compiles
             del m
             times = []
-            for _ in range(repeat if ordering == "batched" else 1):
+            runs = repeat if ordering == "batched" else 1
+            for _ in range(runs):
                 # the pre-sized map is allocated (and its pages touched) before the clock starts
                 m0 = new_map(params, block_capacity)
                 jax.block_until_ready(m0.layers)
@@ -107,7 +108,7 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
                 m = integrate(m0, rays, ordering=ordering, batch_size=batch_size)
                 jax.block_until_ready(m.layers.occ)
                 times.append(time.perf_counter() - t0)
-                if len(times) < repeat:
+                if len(times) < runs:
                     del m
             t = min(times)
             rec = {"config": "ndt_tm" if ndt else "occupancy", "ordering": ordering, "rays": n,

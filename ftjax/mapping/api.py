@@ -6,9 +6,10 @@ Per chunk of rays (host, vectorised numpy around a few jitted calls):
      plus the sample and secondary-sample blocks; allocate the missing ones (doubling the block capacity when
      needed, logged and counted) and build the chunk's lookup: a dense box of block slots (`DenseGrid`, one
      gather per visit) or, for rays kilometres apart, the compressed `LookupGrid`;
-  3. per batch, dispatch the device ops of the ordering (`batched`: `miss_op` on segment rows, then one
-     `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word;
-  4. read the error words once per chunk. If op i failed (a visit in a block the block walk did not predict,
+  3. per batch, dispatch the device ops of the ordering (`batched`: `walk_op` + `miss_op` on segment rows,
+     then one `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word;
+  4. read the error words once per chunk, after the next chunk went through 1-2 (a software pipeline). If op
+     i failed (a visit in a block the block walk did not predict,
      which only happens where the two walks disagree at a block corner; a walk or NDT-slot overflow; segment
      rows outside the seed's envelope), ops < i are applied and ops >= i changed nothing: allocate what
      is missing (or enlarge the capacity, or re-plan the rays) and redo from op i. Nothing is ever dropped
@@ -19,6 +20,11 @@ Walk lengths are known on the host, so each ray gets the segment rows it needs (
 ends early rather than spill a few rows into a second, mostly padded op). The fallback layout (`plan_grouped`)
 is one unseeded row per ray in power-of-two widths. The number of distinct shapes compiled is counted in
 MapStats.compiles and logged.
+
+Devices: everything that reads no map state (the ray filter, the block walk of 2, `walk_op`) runs on a second
+CPU device when JAX has one (`helper_device`; `ftjax.runtime.configure_cpu`, which the CLI calls), so that it
+overlaps the map updates on the first. The result is identical with one device (tested), which is what a GPU
+uses.
 """
 from __future__ import annotations
 
@@ -315,7 +321,7 @@ class _Driver:
         self.grid = jax.device_put(host, self.main)
         self.walk_grid = self.grid if self.helper is None else jax.device_put(host, self.helper)
         if len(missing) or self.block_coords is None:
-            self.block_coords = jnp.asarray(np.array(self.index.coords))
+            self.block_coords = jax.device_put(np.array(self.index.coords), self.main)
         self.grid_sig = tuple(int(a.shape[0]) for a in args)
 
     def current_map(self) -> VoxelMap:

@@ -2,17 +2,19 @@
 
 A batch is applied by a few jitted device ops that the host driver (`api.py`) chains:
 
-1. `miss_op` once per batch (more for very long rays). Its rows are *segment rows* (`rowwalk`): each ray's
+1. `walk_op` then `miss_op`, once per batch (more for very long rays). `walk_op` reads no map state (the driver
+   runs it on a second CPU device when there is one): its rows are *segment rows* (`rowwalk`), each ray's
    visits cut at crossings of its dominant axis into rows of at most 32, each row walked in walk order from a
-   merge-rank seed, so one static shape serves every ray length. Each visit is mapped to a layer row through
-   the chunk's lookup (`blocks.DenseGrid` or `LookupGrid`), and the misses are applied against the pre-batch
+   merge-rank seed, so one static shape serves every ray length; each visit is mapped to a layer row through
+   the chunk's lookup (`blocks.DenseGrid` or `LookupGrid`). `miss_op` applies the misses against the pre-batch
    state, fully parallel: `occ = max(vmin, (occ == inf ? 0 : occ) + Σ δ)` with δ from
    `rules.miss_increment`, `miss += Σ is_miss`, `trav += Σ chord`. Misses never change S, μ or n, so several
    miss ops of a batch are the same as one fused miss phase. The scatter-adds start from the stored value and
    add the increments in ray order, so a voxel that is only missed in a batch gets exactly the sequential
    (OHM CPU) value. Rows whose seed is outside the placement's proven envelope (never seen on real rays) are
    redone with one unseeded row per ray in power-of-two widths: the ordered walk itself.
-2. `hit_op` once per batch: the batch's samples sorted by sample voxel (stable, so ray order within a voxel).
+2. `hit_op` once per batch: the batch's samples sorted by sample voxel (stable, so ray order within a voxel),
+   skipping the secondary-sample pass at run time when the batch has none.
    Every sample's *prior* state (mean, covariance, intensity statistics, count) is computed in closed form from
    segmented exclusive prefix sums in voxel-local float64 coordinates:
      mean        mu_k = m0 + Σ_{j<k} (z_j - m0) / c_k                  (unquantised inside the group)
