@@ -131,16 +131,15 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, seg_axis, se
     lookup (`DenseGrid` or `LookupGrid` device_args()).
     Returns (rows [N, W] int32: the layer row of each visit, in walk order; NO_VISIT for an empty slot,
     MISSING_ROW for a block not in the lookup; chord [N, W] float32 m: exit - enter range of each visit;
-    bits [] int32: MapError
-    MISSING_BLOCK, WALK_OVERFLOW (a row with more than W visits), NEEDS_ORDERED (a seeded row outside the merge
-    placement's envelope: redo its ray unseeded)).
+    bits [] int32: MapError MISSING_BLOCK, WALK_OVERFLOW (a row with more than W visits), NEEDS_ORDERED (a
+    seeded row outside the merge placement's envelope: redo its ray unseeded)).
     """
     bd = int(params.block_dim)
 
     def row_and_chord(kx, ky, kz, enter, exit_, valid):
         # the walk's only per-slot output, so that XLA computes each step once: the layer row code in the low
         # 32 bits, the float32 chord in the high 32
-        rows, found = lookup_rows_xyz(kx, ky, kz, grid, bd, MISSING_ROW)
+        rows, _ = lookup_rows_xyz(kx, ky, kz, grid, bd, MISSING_ROW)
         word = lax.bitcast_convert_type(jnp.where(valid, rows, NO_VISIT), U32)
         chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
         return word.astype(jnp.uint64) | (chord.astype(jnp.uint64) << 32)
@@ -181,8 +180,8 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits
     bits = walk_bits
     rows = jnp.where(rows >= 0, rows, C)            # C: no visit (dropped by every scatter)
     g = jnp.minimum(rows, C - 1)
-    # layers are read only here, after the walk: inside its loop, a read of a donated layer makes XLA copy the
-    # whole layer, and even a read of `count` made the loop ~25 % slower
+    # the layers are read here, never inside the walk's loop (there a read of a donated layer made XLA copy the
+    # whole layer, and even a read of `count` made the loop ~25 % slower)
     if not ndt:
         need = jnp.zeros(rows.shape, bool)
     elif params.sample_threshold >= 1:

@@ -155,6 +155,14 @@ def test_walks_on_a_second_device_give_the_same_map(monkeypatch):
     assert two.stats.block_growths >= 1 and two.stats.batches == one.stats.batches >= 6
     assert two.layers.occ.devices() == {main}
     _same_maps(one, two)
+    # a redo inside the pipeline: every chunk's block walk predicts half its blocks, so its ops fail and are redone
+    # after the next chunk has been predicted
+    monkeypatch.setattr(api, "USE_HELPER_DEVICE", True)
+    orig = api._Driver.predict_blocks
+    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, ch, dense: orig(self, ch, dense)[::2])
+    redone = integrate(new_map(P_NDT, block_capacity=1), rays, "batched", batch_size=256)
+    assert redone.stats.redos >= 3
+    _same_maps(one, redone)
 
 
 def _grouped_plan(self, ch, b0, b1):
