@@ -123,7 +123,7 @@ def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: floa
         valid = ~done & ~(exclude_end & at_end) & ~((j == 0) & skip_first)
         out = emit(key_start[0] + sd[0] * c[0], key_start[1] + sd[1] * c[1], key_start[2] + sd[2] * c[2], enter,
                    exit_, valid)
-        c_a = jnp.where(axis == 0, c[0], jnp.where(axis == 1, c[1], c[2]))
+        c_a = pick_a(c)
         finish = done | at_end | ((step == axis) & (c_a + 1 >= kend))
         w = jnp.where(finish, w | (1 << _DONE), w + jnp.left_shift(jnp.int64(1), (COUNT_BITS * step).astype(jnp.int64)))
         return w, out

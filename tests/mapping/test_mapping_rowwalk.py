@@ -11,8 +11,8 @@ from ftjax.mapping.params import MapParams
 from ftjax.mapping.rowwalk import plan_rows_np, walk_rows
 from ftjax.mapping.walk import walk_rays_scan
 
-from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays,
-                               visit_tuples)
+from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, near_and_far_rays, no_length_rays,
+                               padded_case, snapped_rays, tie_cases, visit_tuples)
 
 P = MapParams()
 RES = P.resolution
@@ -61,29 +61,20 @@ def _check(s, e, exs=None, exe=None, rv=None, width=32, what=""):
 
 def test_rows_equal_scan_random_rays_near_and_far():
     rng = np.random.default_rng(31)
-    for offset in (0.0, 1000.0, np.array([-1000.0, 1000.0, -3.0])):
-        s, e = _random_rays(rng, N_EQ)
-        e = s + (e - s) * 1.4
+    for offset, s, e in near_and_far_rays(rng):
         for width in (32, 8):
-            ray = _check(s + offset, e + offset, *_flags(rng, N_EQ), width=width, what=f"offset {offset} W {width}")
+            ray = _check(s, e, *_flags(rng, N_EQ), width=width, what=f"offset {offset} W {width}")
             assert np.bincount(ray).max() >= (2 if width == 32 else 4)   # rays cut into several (seeded) rows
 
 
 def test_rows_equal_scan_adversarial_ties():
-    s, e = _tie_rays()
-    for lo in range(0, len(s), N_EQ):
-        sl = slice(lo, lo + N_EQ)
-        n = len(s[sl])
-        for exs, exe in ((False, False), (True, True), (True, False), (False, True)):
-            _check(s[sl], e[sl], exs=np.full(n, exs), exe=np.full(n, exe), width=8, what=f"ties {lo} {exs} {exe}")
+    for what, s, e, exs, exe in tie_cases():
+        _check(s, e, exs=exs, exe=exe, width=8, what=what)
 
 
 def test_rows_zero_length_rays():
     rng = np.random.default_rng(7)
-    s = rng.uniform(-3, 3, (N_EQ, 3))
-    s[: N_EQ // 2] = np.round(s[: N_EQ // 2] / RES) * RES
-    e = s + rng.normal(size=(N_EQ, 3)) * 3e-4
-    e[::4] = s[::4]
+    s, e = no_length_rays(rng)
     _check(s, e, *_flags(rng, N_EQ), width=8, what="no length")
 
 

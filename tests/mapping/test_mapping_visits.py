@@ -9,8 +9,8 @@ from ftjax.mapping.params import MapParams
 from ftjax.mapping.visits import visit_slots_needed_np, walk_visits
 from ftjax.mapping.walk import walk_rays_scan
 
-from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, _tie_rays, padded_case, snapped_rays,
-                               visit_tuples)
+from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, near_and_far_rays, no_length_rays, padded_case,
+                               snapped_rays, tie_cases, visit_tuples)
 
 P = MapParams()
 RES = P.resolution
@@ -51,28 +51,19 @@ def _check(s, e, exs=None, exe=None, rv=None, m=M, expect_fast=True, what=""):
 
 def test_visits_equal_scan_random_rays_near_and_far():
     rng = np.random.default_rng(21)
-    for offset in (0.0, 1000.0, np.array([-1000.0, 1000.0, -3.0])):
-        s, e = _random_rays(rng, N_EQ)
-        e = s + (e - s) * 1.4
-        ref = _check(s + offset, e + offset, *_flags(rng, N_EQ), what=f"offset {offset}")
+    for offset, s, e in near_and_far_rays(rng):
+        ref = _check(s, e, *_flags(rng, N_EQ), what=f"offset {offset}")
         assert ref.n_visits.max() > 10
 
 
 def test_visits_equal_scan_adversarial_ties():
-    s, e = _tie_rays()
-    for lo in range(0, len(s), N_EQ):
-        sl = slice(lo, lo + N_EQ)
-        n = len(s[sl])
-        for exs, exe in ((False, False), (True, True), (True, False), (False, True)):
-            _check(s[sl], e[sl], exs=np.full(n, exs), exe=np.full(n, exe), what=f"ties {lo} {exs} {exe}")
+    for what, s, e, exs, exe in tie_cases():
+        _check(s, e, exs=exs, exe=exe, what=what)
 
 
 def test_visits_zero_length_rays():
     rng = np.random.default_rng(6)
-    s = rng.uniform(-3, 3, (N_EQ, 3))
-    s[: N_EQ // 2] = np.round(s[: N_EQ // 2] / RES) * RES
-    e = s + rng.normal(size=(N_EQ, 3)) * 3e-4
-    e[::4] = s[::4]
+    s, e = no_length_rays(rng)
     _check(s, e, *_flags(rng, N_EQ), what="no length")
 
 

@@ -222,12 +222,43 @@ def _flags(rng, n):
     return rng.uniform(size=n) < 0.4, rng.uniform(size=n) < 0.5, rng.uniform(size=n) < 0.95
 
 
+NEAR_AND_FAR = (0.0, 1000.0, np.array([-1000.0, 1000.0, -3.0]))
+EXCLUSION_PAIRS = ((False, False), (True, True), (True, False), (False, True))
+
+
+def near_and_far_rays(rng, offsets=NEAR_AND_FAR):
+    """N_EQ random rays (`_random_rays`) stretched to up to ~60 visits, shifted by each offset: yields (offset,
+    start, end). The caller draws its flags after each yield (the rng order of the tests' cases)."""
+    for offset in offsets:
+        s, e = _random_rays(rng, N_EQ)
+        e = s + (e - s) * 1.4
+        yield offset, s + offset, e + offset
+
+
+def tie_cases(pairs=EXCLUSION_PAIRS):
+    """The adversarial tie rays (`_tie_rays`) in slices of N_EQ, each with every (exclude_start, exclude_end)
+    pair of `pairs`: yields (label, start, end, exclude_start, exclude_end)."""
+    s, e = _tie_rays()
+    for lo in range(0, len(s), N_EQ):
+        sl = slice(lo, lo + N_EQ)
+        n = len(s[sl])
+        for exs, exe in pairs:
+            yield f"ties {lo} {exs} {exe}", s[sl], e[sl], np.full(n, exs), np.full(n, exe)
+
+
+def no_length_rays(rng):
+    """N_EQ rays below OHM's length epsilon (|d|^2 < 1e-6: no length, every range 0), half of them starting on
+    voxel faces or corners (so that tiny rays cross several faces), every fourth of zero length."""
+    s = rng.uniform(-3, 3, (N_EQ, 3))
+    s[: N_EQ // 2] = np.round(s[: N_EQ // 2] / RES) * RES
+    e = s + rng.normal(size=(N_EQ, 3)) * 3e-4
+    e[::4] = s[::4]
+    return s, e
+
+
 def test_merge_equals_scan_random_rays_near_and_far():
     rng = np.random.default_rng(11)
-    for offset in (0.0, 1000.0, -1000.0, np.array([-1000.0, 1000.0, -3.0])):
-        s, e = _random_rays(rng, N_EQ)
-        e = s + (e - s) * 1.4  # up to ~60 visits
-        s, e = s + offset, e + offset
+    for offset, s, e in near_and_far_rays(rng, (0.0, 1000.0, -1000.0, NEAR_AND_FAR[2])):
         w = _compare_all(s, e, *_flags(rng, N_EQ), what=f"offset {offset}")
         assert w.n_visits.max() > 10 and not w.overflow.any()
 
@@ -250,12 +281,9 @@ def _tie_rays():
 
 
 def test_merge_equals_scan_adversarial_ties():
+    for what, s, e, exs, exe in tie_cases(EXCLUSION_PAIRS[:3]):
+        _compare_all(s, e, exs=exs, exe=exe, what=what)
     s, e = _tie_rays()
-    for lo in range(0, len(s), N_EQ):
-        sl = slice(lo, lo + N_EQ)
-        n = len(s[sl])
-        for exs, exe in ((False, False), (True, True), (True, False)):
-            _compare_all(s[sl], e[sl], exs=np.full(n, exs), exe=np.full(n, exe), what=f"ties {lo} {exs} {exe}")
     ks, _ = point_to_key_np(s, P)
     ke, _ = point_to_key_np(e, P)
     assert (walk_steps_needed_np(ks, ke) > 20).any()                # the long diagonals tie on every step
@@ -263,10 +291,7 @@ def test_merge_equals_scan_adversarial_ties():
 
 def test_merge_zero_and_subepsilon_lengths_are_all_ties():
     rng = np.random.default_rng(5)
-    s = rng.uniform(-3, 3, (N_EQ, 3))
-    s[: N_EQ // 2] = np.round(s[: N_EQ // 2] / RES) * RES   # on faces/corners: tiny rays cross several faces
-    e = s + rng.normal(size=(N_EQ, 3)) * 3e-4                # |d|^2 < 1e-6: no length, every range 0
-    e[::4] = s[::4]
+    s, e = no_length_rays(rng)
     ks, _ = point_to_key_np(s, P)
     ke, _ = point_to_key_np(e, P)
     assert (walk_steps_needed_np(ks, ke) > 1).sum() > 20      # face crossings that are all exact ties
