@@ -53,6 +53,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+try:   # JAX-internal: a scatter with a combiner and caller-given updates (`scatter_combine`)
+    from jax._src.core import ShapedArray as _ShapedArray
+    from jax._src.lax.lax import _reduction_jaxpr
+    from jax._src.lax.slicing import scatter_p as _scatter_p
+except ImportError:   # pragma: no cover
+    _reduction_jaxpr = _scatter_p = None
+
 from . import rules
 from .blocks import dense_cells, lookup_rows, lookup_rows_xyz, rows_to_keys
 from .keys import voxel_centre
@@ -150,10 +157,11 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, ray, seg_axi
     chunk ray of each row (-1: a padding row); seg_axis, seg_kbeg, seg_kend: [N] int32, the visits of row i
     are those of its ray with seg_axis step count in [seg_kbeg, seg_kend); max_steps: the row width W.
     grid: the chunk's lookup (`DenseGrid` or `LookupGrid` device_args()).
-    Returns (rows [N, W] int32: the layer row of each visit, in walk order; NO_VISIT for an empty slot,
-    MISSING_ROW for a block not in the lookup; chord [N, W] float32 m: exit - enter range of each visit;
-    bits [] int32: MapError MISSING_BLOCK, WALK_OVERFLOW (a row with more than W visits), NEEDS_ORDERED (a
-    seeded row outside the merge placement's envelope: redo its ray unseeded)).
+    Returns (visits [N, W] uint64: per slot in walk order, the layer row of the visit in the low 32 bits
+    (int32 bits; NO_VISIT for an empty slot, MISSING_ROW for a block not in the lookup) and the float32
+    bits of its chord, exit - enter range in m, in the high 32 (`unpack_visits`); bits [] int32: MapError
+    MISSING_BLOCK, WALK_OVERFLOW (a row with more than W visits), NEEDS_ORDERED (a seeded row outside the
+    merge placement's envelope: redo its ray unseeded)). One packed array: one transpose and one transfer.
     """
     r = jnp.maximum(ray, 0)
     start, end, key_start, key_end = (take_columns(x, r) for x in (start, end, key_start, key_end))
@@ -161,8 +169,7 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, ray, seg_axi
     bd = int(params.block_dim)
 
     def row_and_chord(kx, ky, kz, enter, exit_, valid):
-        # the walk's only per-slot output, so that XLA computes each step once: the layer row code in the low
-        # 32 bits, the float32 chord in the high 32
+        # the walk's only per-slot output, so that XLA computes each step once
         rows, _ = lookup_rows_xyz(kx, ky, kz, grid, bd, MISSING_ROW)
         word = lax.bitcast_convert_type(jnp.where(valid, rows, NO_VISIT), U32)
         chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
@@ -171,24 +178,50 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, ray, seg_axi
     out, overflow, envelope_ok = walk_rows(start, end, key_start, key_end, seg_axis, seg_kbeg, seg_kend,
                                            params.resolution, max_steps, params.exclude_origin, ~clipped_end,
                                            ray_valid, params.region_dim, row_and_chord)
-    packed = out.T                                  # [N, W]: row-major is ray order, the order of the adds
-    rows = lax.bitcast_convert_type((packed & 0xFFFFFFFF).astype(U32), jnp.int32)
-    chord = lax.bitcast_convert_type((packed >> 32).astype(U32), F32)
-    bits = jnp.where(jnp.any(rows == MISSING_ROW), int(MapError.MISSING_BLOCK), 0)
+    visits = out.T                                  # [N, W]: row-major is ray order, the order of the adds
+    missing = jnp.any((visits & 0xFFFFFFFF) == np.uint64(np.uint32(np.int32(MISSING_ROW).view(np.uint32))))
+    bits = jnp.where(missing, int(MapError.MISSING_BLOCK), 0)
     bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
     bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED)).astype(jnp.int32)
+    return visits, bits
 
-    return rows, chord, bits
+
+def unpack_visits(visits):
+    """walk_op's packed visits [...] uint64 -> (rows [...] uint32: the layer row, NO_VISIT / MISSING_ROW as
+    2^32 - 1 / 2^32 - 2, so out of range of every layer; chord [...] float32 m)."""
+    rows = (visits & 0xFFFFFFFF).astype(U32)
+    chord = lax.bitcast_convert_type((visits >> 32).astype(U32), F32)
+    return rows, chord
+
+
+_SCATTER_DIMS = lax.ScatterDimensionNumbers(update_window_dims=(), inserted_window_dims=(0,),
+                                            scatter_dims_to_operand_dims=(0,))
+
+
+def scatter_combine(operand, idx, updates, f):
+    """operand.at[idx] <- f(operand[idx], updates) one update after another, in index order; idx [S] int,
+    entries out of range dropped; updates [S] of operand's dtype, which f may ignore.
+
+    `x.at[idx].apply(g)` does the same for an f that ignores its update, but materialises a placeholder
+    update array of S zeros; here any existing [S] array serves (for the miss op's three scatters of ~0.5 M
+    slots that is ~25 % of the op). It binds JAX's scatter primitive with the combiner (JAX-internal API); on
+    a JAX without it, the public `.apply` path gives the same values."""
+    if _scatter_p is None:
+        return operand.at[idx].apply(lambda v: f(v, None), mode="drop")
+    jaxpr, consts = _reduction_jaxpr(f, _ShapedArray((), operand.dtype))
+    return _scatter_p.bind(operand, idx[:, None], updates, update_jaxpr=jaxpr, update_consts=consts,
+                           dimension_numbers=_SCATTER_DIMS, indices_are_sorted=False, unique_indices=False,
+                           mode=lax.GatherScatterMode.FILL_OR_DROP)
 
 
 @partial(jax.jit, static_argnames=("params", "ndt_slots"), donate_argnames=("occ", "miss", "trav"))
-def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits, ray, start, end, block_coords,
+def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray, start, end, block_coords,
             params: MapParams, ndt_slots: int):
     """Apply one group of segment rows' misses (order-free) against the current state (`walk_op` walked them).
 
     occ, miss, trav: [C] layers (donated, updated); count, cov, mean_coord: [C] read only.
     err: [] int32 sticky MapError bits.
-    rows, chord, walk_bits: `walk_op`'s outputs for the N rows; ray [N] int32: the chunk ray of each row;
+    visits, walk_bits: `walk_op`'s outputs for the N rows; ray [N] int32: the chunk ray of each row;
     start, end: [3, P] float64, the chunk's rays (as given to walk_op).
     block_coords: [B_cap, 3] int32 block coordinate of each storage slot.
     ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
@@ -199,52 +232,57 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits
     """
     C = occ.shape[0]
     bd = int(params.block_dim)
+    W = visits.shape[1]
     ndt = params.ndt
-    bits = walk_bits
     # flat [S] slots in ray order (row-major); S = N * W is a multiple of 32 for every op the driver builds
-    r = rows.reshape(-1)
-    r = jnp.where(r >= 0, r, C)                     # C: no visit (dropped by every scatter)
+    r, chord = unpack_visits(visits.reshape(-1))
+    bits = walk_bits
     # the layers are read here, never inside the walk's loop (there a read of a donated layer made XLA copy the
     # whole layer, and even a read of `count` made the loop ~25 % slower)
-    if not ndt:
-        need = None
-    elif params.sample_threshold >= 1:
-        # a voxel with samples has been hit, so it is observed: the count alone decides (no occupancy read)
-        need = (r < C) & (count[jnp.minimum(r, C - 1)] >= params.sample_threshold)
-    else:
-        need = (r < C) & (occ[jnp.minimum(r, C - 1)] != jnp.inf)
     if ndt:
+        ri = jnp.minimum(r, C - 1)
+        if params.sample_threshold >= 1:
+            # a voxel with samples has been hit, so it is observed: the count alone decides (no occupancy read)
+            need = (r < C) & (count[ri] >= params.sample_threshold)
+        else:
+            need = (r < C) & (occ[ri] != jnp.inf)
         # the few visits that need the NDT likelihood (forest rays: ~1 % of the slots)
         idx, n_need = compact_sparse(need, ndt_slots)
         bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
         ic = jnp.minimum(idx, r.shape[0] - 1)
-        gk = jnp.minimum(r[ic], C - 1)
-        ray_k = jnp.maximum(ray[ic // rows.shape[1]], 0)
+        gk = jnp.minimum(r[ic], C - 1).astype(jnp.int32)
+        nrow = jnp.where(idx < r.shape[0], gk, C)
+        ray_k = jnp.maximum(ray[ic // W], 0)
         keys = rows_to_keys(gk, block_coords, bd, jnp)
         mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
-        d_k, m_k = rules.miss_increment(occ[gk], cov[gk], mean_pos, count[gk],
+        prior = (occ[gk], miss[gk])
+        d_k, m_k = rules.miss_increment(prior[0], cov[gk], mean_pos, count[gk],
                                         take_columns(start, ray_k).T, take_columns(end, ray_k).T, params)
+    else:
+        prior = ()
     err_out = (err | bits).astype(jnp.int32)
-    ok = err_out == 0
-    visit = jnp.where(ok, r, C)
-    # A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only), so the plain
-    # misses and the NDT ones go to disjoint voxels, each in ray order: a voxel only missed gets exactly the
-    # sequential (OHM CPU) value. An unobserved voxel's first miss sets v = m (OHM): the plain update is
-    # v <- (v == inf ? 0 : v) + m, one read-modify-write per visit. The NDT adds go first: their increments
-    # read the pre-op occupancy, and after the plain update XLA would copy the whole layer to keep it.
-    if ndt:
-        nrow = jnp.where(ok & (idx < r.shape[0]), gk, C)
-        occ = occ.at[nrow].add(d_k, mode="drop")
-        if params.ndt_tm:
-            miss = miss.at[nrow].add(m_k.astype(U32), mode="drop")
-    plain = visit if need is None else jnp.where(need, C, visit)
-    # (numpy scalars: a scatter combiner may not close over tracers)
     m_val, zero, one = np.float32(params.miss_value), np.float32(0.0), np.uint32(1)
-    occ = occ.at[plain].apply(lambda v: jnp.where(v == np.inf, zero, v) + m_val, mode="drop")
-    if params.ndt_tm:
-        miss = miss.at[plain].apply(lambda v: v + one, mode="drop")
-    if params.traversal:
-        trav = trav.at[visit].add(chord.reshape(-1), mode="drop")
+
+    def apply(occ, miss, trav, prior):
+        # Every visit gets the plain miss (an unobserved voxel's first miss sets v = m, as OHM): one scatter per
+        # layer over one index array, each in ray order, so a voxel only missed gets exactly the sequential (OHM
+        # CPU) value. A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only):
+        # those voxels are then set back to their prior value and get their NDT increments, in ray order.
+        # The barrier keeps the prior-value gathers ahead of the in-place scatters (else XLA copies the layers).
+        occ, miss, prior = lax.optimization_barrier((occ, miss, prior))
+        occ = scatter_combine(occ, r, chord, lambda v, _: jnp.where(v == np.inf, zero, v) + m_val)
+        if params.ndt_tm:
+            miss = scatter_combine(miss, r, r, lambda v, _: v + one)
+        if params.traversal:
+            trav = trav.at[r].add(chord, mode="drop")
+        if ndt:
+            occ = occ.at[nrow].set(prior[0], mode="drop").at[nrow].add(d_k, mode="drop")
+            if params.ndt_tm:
+                miss = miss.at[nrow].set(prior[1], mode="drop").at[nrow].add(m_k.astype(U32), mode="drop")
+        return occ, miss, trav
+
+    # a failed op (or one after a failed op) changes nothing
+    occ, miss, trav = lax.cond(err_out == 0, apply, lambda o, m, t, _: (o, m, t), occ, miss, trav, prior)
     return occ, miss, trav, err_out
 
 
