@@ -16,8 +16,10 @@ higher axis. A voxel's enter range is its latest crossing, max_b T_b(c_b - 1) (t
 ties resolve to the lower axis, the later step). Its exit range is the smallest next crossing, or the ray
 length in K1. Unseeded rows (row 0, so every one-row ray) are the ordered walk itself and need no envelope.
 
-The loop carries one int64 per row: three 21-bit step counts and a done bit. Everything else is recomputed
-from the counts at each step. That keeps XLA's loop body at two fused kernels (carried state in several
+The loop carries one int64 per row: three 20-bit step counts, a done bit and the axis whose crossing entered
+the current voxel (3: none, the ray's start voxel). Everything else is recomputed from them at each step: the
+enter range is that axis's crossing, the same value as the latest crossing (on a tie all tied crossings are
+equal), i.e. the previous visit's exit; a seeded row's first voxel was entered by its axis A. That keeps XLA's loop body at two fused kernels (carried state in several
 arrays costs one kernel and one copy per array and step, 2x slower on CPU). Keys and ranges are bit-identical
 to the ordered walk's (tests/mapping/test_mapping_rowwalk.py).
 """
@@ -27,12 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .walk import _event_time, _geometry, _merge_counts, latest_crossing, merge_envelope_ok, reduce3
+from .walk import _event_time, _geometry, _merge_counts, merge_envelope_ok, reduce3
 
 _INF = np.inf
-COUNT_BITS = 21
-MAX_AXIS_STEPS = (1 << COUNT_BITS) - 1   # crossings per axis a row walk can count (a 200 km ray at 0.1 m)
-_DONE = 62                               # bit of the carried word: the row is finished
+COUNT_BITS = 20
+MAX_AXIS_STEPS = (1 << COUNT_BITS) - 1   # crossings per axis a row walk can count (a 100 km ray at 0.1 m)
+_DONE = 3 * COUNT_BITS                   # bit of the carried word: the row is finished
+_LAST = _DONE + 1                        # 2 bits: the axis that entered the current voxel (3: none)
 LAST_ROW = 1 << 30                       # kend of a ray's last row: it ends where the ray does
 
 
@@ -103,12 +106,14 @@ def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: floa
     seed = _merge_counts(tau[:, None], axis[:, None], jnp.maximum(kbeg - 1, 0)[:, None], t0.T, dt.T, D.T, has_len)
     c0 = [jnp.where(seeded, c[:, 0], 0).astype(jnp.int64) for c in seed]
     word = c0[0] | (c0[1] << COUNT_BITS) | (c0[2] << 2 * COUNT_BITS) | \
-        jnp.where(ray_valid, 0, 1 << _DONE).astype(jnp.int64)
+        jnp.where(ray_valid, 0, 1 << _DONE).astype(jnp.int64) | \
+        (jnp.where(seeded, axis, 3).astype(jnp.int64) << _LAST)
     skip_first = ~seeded & exclude_start & ~stuck
     mask = (1 << COUNT_BITS) - 1
 
     def body(w, j):
-        done = (w >> _DONE) != 0
+        done = ((w >> _DONE) & 1) != 0
+        last = ((w >> _LAST) & 3).astype(jnp.int32)
         c = [((w >> (COUNT_BITS * b)) & mask).astype(jnp.int32) for b in range(3)]
         tn = [jnp.where(c[b] < D[b], _event_time(t0[b], dt[b], c[b]), _INF) for b in range(3)]
         at_end = (c[0] == D[0]) & (c[1] == D[1]) & (c[2] == D[2])
@@ -117,17 +122,22 @@ def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: floa
         lt2 = t01 < tn[2]
         step = jnp.where(lt2, jnp.where(lt01, 0, 1), 2)          # ties to the higher axis, as `walk._select`
         exit_ = jnp.where(at_end, length, jnp.where(lt2, t01, tn[2]))
-        tl = [jnp.where(c[b] > 0, _event_time(t0[b], dt[b], jnp.maximum(c[b] - 1, 0)), -_INF) for b in range(3)]
-        enter = jnp.where((c[0] == 0) & (c[1] == 0) & (c[2] == 0), 0.0, latest_crossing(*tl))
+
+        def pick(v):
+            return jnp.where(last == 0, v[0], jnp.where(last == 1, v[1], v[2]))
+
+        enter = jnp.where(last == 3, 0.0, _event_time(pick(t0), pick(dt), jnp.maximum(pick(c) - 1, 0)))
         enter = jnp.where(stuck & (j == 0), _INF, enter)
         valid = ~done & ~(exclude_end & at_end) & ~((j == 0) & skip_first)
         out = emit(key_start[0] + sd[0] * c[0], key_start[1] + sd[1] * c[1], key_start[2] + sd[2] * c[2], enter,
                    exit_, valid)
         c_a = pick_a(c)
         finish = done | at_end | ((step == axis) & (c_a + 1 >= kend))
-        w = jnp.where(finish, w | (1 << _DONE), w + jnp.left_shift(jnp.int64(1), (COUNT_BITS * step).astype(jnp.int64)))
+        stepped = (w + jnp.left_shift(jnp.int64(1), (COUNT_BITS * step).astype(jnp.int64))) & ~(3 << _LAST) | \
+            (step.astype(jnp.int64) << _LAST)
+        w = jnp.where(finish, w | (1 << _DONE), stepped)
         return w, out
 
     w, out = lax.scan(body, word, jnp.arange(width, dtype=jnp.int32))
-    return out, ((w >> _DONE) == 0) & ray_valid, ok
+    return out, (((w >> _DONE) & 1) == 0) & ray_valid, ok
 
