@@ -342,3 +342,35 @@ def test_compact_sparse_matches_flatnonzero(density):
         k = min(size, len(want))
         assert np.array_equal(idx[:k], want[:k])
         assert np.all(idx[k:] == s)
+
+
+@pytest.mark.parametrize("internal", [True, False])
+def test_scatter_combine_applies_updates_in_index_order(internal, monkeypatch):
+    """`scatter_combine` (the miss op's three scatters) against a sequential numpy loop: duplicate indices
+    combined one after another in index order, out-of-range indices dropped. internal: a combiner that uses its
+    update non-commutatively (so the order shows); else the public `.apply` fallback for a JAX without the
+    internal primitive, with OHM's plain miss, which ignores the update (so only the count of applications
+    shows)."""
+    from ftjax.mapping import batched as B
+
+    if not internal:
+        monkeypatch.setattr(B, "_scatter_p", None)
+    rng = np.random.default_rng(3)
+    op = rng.normal(size=50).astype(np.float32)
+    op[[3, 7]] = np.inf
+    idx = rng.integers(0, 60, 400).astype(np.uint32)           # >= 50: dropped
+    idx[:4] = [3, 3, 7, np.uint32(0xFFFFFFFF)]
+    upd = rng.normal(size=400).astype(np.float32)
+    half, m = np.float32(0.5), np.float32(-0.4)
+
+    def f(v, u):
+        v = jnp.where(v == np.inf, np.float32(0), v)
+        return v * half + u if internal else v + m
+
+    got = np.asarray(B.scatter_combine(jnp.asarray(op), jnp.asarray(idx), jnp.asarray(upd), f))
+    want = op.copy()
+    for i, u in zip(idx, upd):
+        if i < len(want):
+            v = np.float32(0) if want[i] == np.inf else want[i]
+            want[i] = np.float32(v * half + u) if internal else np.float32(v + m)
+    assert np.array_equal(got, want)
