@@ -43,7 +43,7 @@ from . import batched as B
 from .blocks import DenseGrid, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, unpack_block_keys
 from .rays import RayBatch
 from .state import VoxelMap, grow_capacity, with_index
-from .rowwalk import LAST_ROW, MAX_AXIS_STEPS, plan_rows_np, rows_per_ray_np
+from .rowwalk import LAST_ROW, MAX_AXIS_STEPS, plan_rows_np, rows_per_ray_np, split_rays_np
 from .visits import visit_slots_needed_np
 
 log = logging.getLogger("ftjax.mapping")
@@ -181,6 +181,7 @@ class _Chunk:
         d = np.where(finite[:, None], rays.samples - rays.origins, 0.0)
         self.sec_range = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
         self.pad_to = max(pad_to, n)
+        self.split = None       # [3, n] rowwalk.split_rays_np per ray (the driver's, computed once)
         self._host = None
         self._on: dict = {}
 
@@ -370,8 +371,7 @@ class _Driver:
         batch per chunk: both cost time and compiles.)"""
         if self.ordering == "exact":
             return [(b0, min(ch.n, b0 + self.bs)) for b0 in range(0, ch.n, self.bs)]
-        rows = np.zeros(ch.n, np.int64)
-        rows[ch.valid] = rows_per_ray_np(ch.ks[ch.valid], ch.ke[ch.valid], SEG_SLOTS)
+        rows = _row_split(ch)[2]
         cum = np.cumsum(rows)
         k0 = max(-(-ch.n // self.bs), -(-int(cum[-1]) // SEG_MAX_ROWS), 1)
         for k in range(k0, k0 + 4):
@@ -403,7 +403,7 @@ class _Driver:
         """Miss ops of segment rows (`rowwalk.plan_rows_np`: each ray cut into rows of at most SEG_SLOTS visits,
         one static width for every ray length), split at ray boundaries into ops of at most SEG_MAX_ROWS rows.
         op = ("seg", row -> chunk ray, SEG_SLOTS, (axis, kbeg, kend) per row)."""
-        ray, axis, kbeg, kend = plan_rows_np(ch.ks[vrows], ch.ke[vrows], SEG_SLOTS)
+        ray, axis, kbeg, kend = plan_rows_np(None, None, SEG_SLOTS, split=tuple(_row_split(ch)[:, vrows]))
         nrows = np.bincount(ray, minlength=len(vrows))
         ops = []
         start = 0
@@ -540,6 +540,15 @@ class _Driver:
             self.ensure_blocks(packed)
             return [op]
         raise CapacityError(f"mapping update failed with error bits {B.MapError(bits)!r}")
+
+
+def _row_split(ch: _Chunk) -> np.ndarray:
+    """[3, n] `rowwalk.split_rays_np` of the chunk's rays for SEG_SLOTS rows (computed once; 0 for invalid
+    rays): batch_bounds and every batch's plan_segments read it."""
+    if ch.split is None:
+        ch.split = np.zeros((3, ch.n), np.int64)
+        ch.split[:, ch.valid] = split_rays_np(ch.ks[ch.valid], ch.ke[ch.valid], SEG_SLOTS)
+    return ch.split
 
 
 def _segment_rows(slots: np.ndarray, width: int):

@@ -39,8 +39,8 @@ _LAST = _DONE + 1                        # 2 bits: the axis that entered the cur
 LAST_ROW = 1 << 30                       # kend of a ray's last row: it ends where the ray does
 
 
-def _split(key_start, key_end, width: int):
-    """Per ray: (dominant axis A, A crossings per row K, number of rows); see `plan_rows_np`."""
+def split_rays_np(key_start, key_end, width: int):
+    """Per ray [N]: (dominant axis A, A crossings per row K, number of rows), int64; see `plan_rows_np`."""
     D = np.abs(np.asarray(key_end, np.int64) - np.asarray(key_start, np.int64)).reshape(-1, 3)
     assert not len(D) or D.max() <= MAX_AXIS_STEPS, "rays beyond MAX_AXIS_STEPS are rejected by the driver"
     A = np.argmax(D, axis=1)
@@ -53,13 +53,13 @@ def _split(key_start, key_end, width: int):
 
 def rows_per_ray_np(key_start, key_end, width: int) -> np.ndarray:
     """[N] int64: the rows `plan_rows_np` cuts each ray into."""
-    return _split(key_start, key_end, width)[2]
+    return split_rays_np(key_start, key_end, width)[2]
 
 
-def plan_rows_np(key_start, key_end, width: int):
+def plan_rows_np(key_start, key_end, width: int, split=None):
     """Cut rays into rows of at most `width` visits (host numpy).
 
-    key_start, key_end: [N, 3] int voxel keys. Returns (ray [R] int64: the ray of each row, rows in ray order;
+    key_start, key_end: [N, 3] int voxel keys (or split: their `split_rays_np`, computed once). Returns (ray [R] int64: the ray of each row, rows in ray order;
     axis [R] int32: the ray's dominant axis A; kbeg, kend [R] int32: the row holds the visits whose A step
     count c_A is in [kbeg, kend)).
     K (A crossings per row) bounds a row's visits: a row spans at most K dt_A of range, in which the axis b
@@ -67,7 +67,7 @@ def plan_rows_np(key_start, key_end, width: int):
     row has at most K (1 + r) + 2 visits with r the sum of those bounds, and K = floor((width - 2) / (1 + r))
     keeps it within `width` (forest rays fill ~80 % of the slots). A ray with at most `width` slots is one row.
     """
-    A, K, nrows = _split(key_start, key_end, width)
+    A, K, nrows = split_rays_np(key_start, key_end, width) if split is None else split
     ray = np.repeat(np.arange(len(A)), nrows)
     i = np.arange(len(ray)) - np.repeat(np.cumsum(nrows) - nrows, nrows)
     kr = K[ray]

@@ -260,6 +260,7 @@ def test_segment_plan_covers_every_ray_once_and_splits_at_ray_boundaries(monkeyp
         ks = rng.integers(-100, 100, (500, 3)).astype(np.int32)
         ke = (ks + rng.integers(-150, 150, (500, 3))).astype(np.int32)
         ke[7] = ks[7] + 64 * api.SEG_SLOTS * 2             # one ray longer than an op: an op of its own
+        n, valid, split = 500, np.ones(500, bool), None
 
     vrows = np.union1d(rng.choice(500, 400, replace=False), [7])
     ops = api._Driver.plan_segments(None, Ch, vrows)
@@ -287,6 +288,7 @@ def test_batch_bounds_cover_the_chunk_within_both_limits():
         ke = (ks + rng.integers(-80, 80, (n, 3))).astype(np.int32)
         valid = rng.random(n) < 0.9
         valid[5] = True
+        split = None
 
     class Drv:
         ordering, bs = "batched", 700
@@ -308,6 +310,7 @@ def test_batch_bounds_cover_the_chunk_within_both_limits():
         mp.setattr(api, "SEG_MAX_ROWS", 2000)
         check(2000, True)
         Ch.ke[5] = Ch.ks[5] + 100000                       # one ray with more rows than an op: greedy, own batch
+        Ch.split = None                                    # (a chunk's row split is computed once)
         b = check(2000, False)
         assert (5, 6) in b
 
