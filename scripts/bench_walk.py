@@ -147,7 +147,7 @@ def segment_rows(n_rays, repeats, width=32, rows_per_op=16384, seed=0):
     import jax.numpy as jnp
     from jax import lax
 
-    from ftjax.mapping.rowwalk import plan_rows_np, walk_rows
+    from ftjax.mapping.rowwalk import plan_rows_np, ray_geometry, walk_rows
     from ftjax.mapping.visits import visit_slots_needed_np, walk_visits_impl
 
     p, start, end, ks, ke = _forest_walk_input(n_rays, seed)
@@ -164,8 +164,8 @@ def segment_rows(n_rays, repeats, width=32, rows_per_op=16384, seed=0):
 
     @jax.jit
     def seeded(s, e, a, b, axis, kb, kd, rv):
-        out, over, ok = walk_rows(s.T, e.T, a.T, b.T, axis, kb, kd, p.resolution, width, jnp.zeros_like(rv),
-                                  jnp.zeros_like(rv), rv, p.region_dim, mix)
+        geo = ray_geometry(s.T, e.T, a.T, b.T, p.resolution, p.region_dim)
+        out, over, ok = walk_rows(geo, a.T, b.T, axis, kb, kd, width, jnp.zeros_like(rv), jnp.zeros_like(rv), rv, mix)
         return out.T, ok
 
     @jax.jit

@@ -443,8 +443,11 @@ class _Driver:
             k = max(MIN_NDT_SLOTS, n * ms // self.ndt_fraction)
             ray = pad(rows.astype(np.int32), -1)
             w = ch.on(self.helper or self.main)
+            if "geometry" not in w:     # once per chunk and device
+                _count_compile(self.acc, "ray_geometry_op", ch.pad_to, p)
+                w["geometry"] = B.ray_geometry_op(w["start"], w["end"], w["ks"], w["ke"], params=p)
             _count_compile(self.acc, "walk_op", n, ms, ch.pad_to, self.lk.sig, p)
-            walked = B.walk_op(w["start"], w["end"], w["ks"], w["ke"], w["valid"], w["clipped"], ray, pad(axis),
+            walked = B.walk_op(w["geometry"], w["ks"], w["ke"], w["valid"], w["clipped"], ray, pad(axis),
                                pad(kbeg), pad(kend, LAST_ROW), self.lk.walk_grid, params=p, max_steps=ms)
             if self.helper is not None:
                 walked = jax.device_put(walked, self.main)

@@ -65,7 +65,7 @@ from .blocks import dense_cells, lookup_rows, lookup_rows_xyz, rows_to_keys
 from .keys import voxel_centre
 from .layers import Layers
 from .params import MapParams, fdiv, no_fma
-from .rowwalk import walk_rows
+from .rowwalk import ray_geometry, walk_rows
 from .visits import end_enter_range, walk_visits_impl
 from .walk import _geometry, _per_ray, reduce3
 
@@ -143,15 +143,22 @@ NO_VISIT = -1        # walk_op row code: an empty slot
 MISSING_ROW = -2     # walk_op row code: a visit whose block is not in the chunk's lookup
 
 
+@partial(jax.jit, static_argnames=("params",))
+def ray_geometry_op(start, end, key_start, key_end, params: MapParams):
+    """`rowwalk.ray_geometry` of a chunk's rays ([3, P] per-axis inputs), once per chunk on the walking device:
+    walk_op gathers it per row instead of recomputing it for each of a ray's ~4 rows."""
+    return ray_geometry(start, end, key_start, key_end, params.resolution, params.region_dim)
+
+
 @partial(jax.jit, static_argnames=("params", "max_steps"))
-def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, ray, seg_axis, seg_kbeg, seg_kend, grid,
+def walk_op(geometry, key_start, key_end, ray_valid, clipped_end, ray, seg_axis, seg_kbeg, seg_kend, grid,
             params: MapParams, max_steps: int):
     """The state-free half of the miss phase: walk one group of segment rows and look up each visit's layer row.
 
     It reads no layer, so the driver can run it on a second device while `miss_op` applies the previous group
     (and it compiles once for every block capacity).
     The chunk's rays (per-axis arrays first, `walk._geometry`'s ax 0; P = the chunk's padded ray count, put on
-    the device once per chunk): start, end: [3, P] float64 (filtered rays); key_start, key_end: [3, P] int32;
+    the device once per chunk): geometry: their `ray_geometry_op`; key_start, key_end: [3, P] int32;
     ray_valid, clipped_end: [P] bool.
     The rows (`rowwalk.plan_rows_np`; a ray's rows are consecutive, rays in batch order): ray [N] int32, the
     chunk ray of each row (-1: a padding row); seg_axis, seg_kbeg, seg_kend: [N] int32, the visits of row i
@@ -164,7 +171,8 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, ray, seg_axi
     merge placement's envelope: redo its ray unseeded)). One packed array: one transpose and one transfer.
     """
     r = jnp.maximum(ray, 0)
-    start, end, key_start, key_end = (take_columns(x, r) for x in (start, end, key_start, key_end))
+    geometry = tuple(take_columns(g, r) if g.ndim == 2 else g[r] for g in geometry)
+    key_start, key_end = take_columns(key_start, r), take_columns(key_end, r)
     ray_valid, clipped_end = ray_valid[r] & (ray >= 0), clipped_end[r]
     bd = int(params.block_dim)
 
@@ -175,9 +183,8 @@ def walk_op(start, end, key_start, key_end, ray_valid, clipped_end, ray, seg_axi
         chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
         return word.astype(jnp.uint64) | (chord.astype(jnp.uint64) << 32)
 
-    out, overflow, envelope_ok = walk_rows(start, end, key_start, key_end, seg_axis, seg_kbeg, seg_kend,
-                                           params.resolution, max_steps, params.exclude_origin, ~clipped_end,
-                                           ray_valid, params.region_dim, row_and_chord)
+    out, overflow, envelope_ok = walk_rows(geometry, key_start, key_end, seg_axis, seg_kbeg, seg_kend, max_steps,
+                                           params.exclude_origin, ~clipped_end, ray_valid, row_and_chord)
     visits = out.T                                  # [N, W]: row-major is ray order, the order of the adds
     missing = jnp.any((visits & 0xFFFFFFFF) == np.uint64(np.uint32(np.int32(MISSING_ROW).view(np.uint32))))
     bits = jnp.where(missing, int(MapError.MISSING_BLOCK), 0)

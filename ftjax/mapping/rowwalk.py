@@ -76,27 +76,37 @@ def plan_rows_np(key_start, key_end, width: int, split=None):
     return ray, A[ray].astype(np.int32), kbeg.astype(np.int32), kend.astype(np.int32)
 
 
-def walk_rows(start, end, key_start, key_end, axis, kbeg, kend, resolution: float, width: int, exclude_start,
-              exclude_end, ray_valid, region_dim: int, emit):
+def ray_geometry(start, end, key_start, key_end, resolution: float, region_dim: int):
+    """The part of the row walk's set-up that depends on the ray only (traceable): computed once per ray and
+    gathered for each of its rows. start, end: [3, N] float64 m; key_start, key_end: [3, N] int32.
+    Returns (length [N] float64, has_len [N] bool, t0, dt [3, N] float64, sd [3, N] int32 (`walk._geometry`),
+    envelope [N] bool: the merge placement is exact for seeds on this ray (`walk.merge_envelope_ok`))."""
+    length, has_len, t0, dt, sd = _geometry(start, end, key_start, resolution, region_dim, ax=0)
+    envelope = merge_envelope_ok(t0, dt, key_end - key_start, sd, has_len, jnp.ones(length.shape, bool), ax=0)
+    return length, has_len, t0, dt, sd, envelope
+
+
+def walk_rows(geometry, key_start, key_end, axis, kbeg, kend, width: int, exclude_start, exclude_end, ray_valid,
+              emit):
     """Walk R segment rows (traceable, for use inside jitted ops).
 
-    start, end: [3, R] float64 m (each row's ray; per-axis rows, see `walk._geometry`); key_start, key_end:
-    [3, R] int32; axis, kbeg, kend: [R] int32
-    (`plan_rows_np`); exclude_start, exclude_end, ray_valid: [R] bool; resolution, width, region_dim: static.
+    geometry: `ray_geometry` of each row's ray ([R] / [3, R] per-axis arrays); key_start, key_end: [3, R]
+    int32; axis, kbeg, kend: [R] int32 (`plan_rows_np`); exclude_start, exclude_end, ray_valid: [R] bool;
+    width: static.
     emit(kx, ky, kz, enter, exit, valid) -> ONE [R] array per step (keys int32, ranges float64 m, valid bool;
     several outputs would make XLA compute the step once per output).
     Returns (out [W, R]: emit's value at each step, slot-major; overflow [R] bool: a valid row with more than
     W visits; ok [] bool: every seeded row is inside the merge placement's envelope -- else the seeds, and so
     those rows, are unreliable and the caller must redo their rays unseeded).
     """
-    length, has_len, t0, dt, sd = _geometry(start, end, key_start, resolution, region_dim, ax=0)
+    length, has_len, t0, dt, sd, envelope = geometry
     delta = key_end - key_start
     D = jnp.abs(delta)
     E = reduce3(jnp.add, D, ax=0)
     stuck = exclude_start & (E == 0)     # OHM's ExcludeStartVoxel step off K0 == K1: one visit of K1 entered at inf
     seeded = kbeg > 0
     needs_seed = ray_valid & seeded & (E > 0)
-    ok = jnp.all(merge_envelope_ok(t0, dt, delta, sd, has_len, needs_seed, ax=0) | ~needs_seed)
+    ok = jnp.all(envelope | ~needs_seed)
 
     def pick_a(v):
         return jnp.where(axis == 0, v[0], jnp.where(axis == 1, v[1], v[2]))

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 
 from ftjax.mapping.params import MapParams
-from ftjax.mapping.rowwalk import plan_rows_np, walk_rows
+from ftjax.mapping.rowwalk import plan_rows_np, ray_geometry, walk_rows
 from ftjax.mapping.walk import walk_rays_scan
 
 from test_mapping_walk import (RAY_PROPERTY_ARGS, N_EQ, _flags, _random_rays, near_and_far_rays, no_length_rays,
@@ -24,7 +24,8 @@ def _rows(s, e, ks, ke, axis, kbeg, kend, exs, exe, rv, width):
     def emit(kx, ky, kz, enter, exit_, valid):
         return kx, ky, kz, enter, exit_, valid
 
-    return walk_rows(s, e, ks, ke, axis, kbeg, kend, RES, width, exs, exe, rv, P.region_dim, emit)
+    return walk_rows(ray_geometry(s, e, ks, ke, RES, P.region_dim), ks, ke, axis, kbeg, kend, width, exs, exe, rv,
+                     emit)
 
 
 def _padded_rows(n_rows):
