@@ -43,7 +43,7 @@ from . import batched as B
 from .blocks import DenseGrid, build_lookup_grid, lookup_rows, next_pow2, pack_block_coords, unpack_block_keys
 from .rays import RayBatch
 from .state import VoxelMap, grow_capacity, with_index
-from .rowwalk import LAST_ROW, MAX_AXIS_STEPS, plan_rows_np, rows_per_ray_np, split_rays_np
+from .rowwalk import LAST_ROW, MAX_AXIS_STEPS, plan_rows_np, split_rays_np
 from .visits import visit_slots_needed_np
 
 log = logging.getLogger("ftjax.mapping")
@@ -188,7 +188,8 @@ class _Chunk:
     def on(self, device) -> dict:
         """The chunk's rays on `device` (put there once; the ops gather their rows by index): per-axis [3, P]
         start, end (float64), ks, ke, sec_key (int32); [P] valid, clipped, has_hit, has_sec, intensity,
-        sec_range. P = pad_to; padding rays are invalid."""
+        sec_range. P = pad_to; padding rays are invalid. The walking device's dict also gets "geometry"
+        (`batched.ray_geometry_op`) before the chunk's first walk op."""
         if device not in self._on:
             if self._host is None:      # padded once, put on each device
                 pad = _padder(self.pad_to)

@@ -177,7 +177,8 @@ def walk_op(geometry, key_start, key_end, ray_valid, clipped_end, ray, seg_axis,
     bd = int(params.block_dim)
 
     def row_and_chord(kx, ky, kz, enter, exit_, valid):
-        # the walk's only per-slot output, so that XLA computes each step once
+        # the walk's only per-slot output, so that XLA computes each step once: the layer row code in the low
+        # 32 bits, the float32 chord in the high 32
         rows, _ = lookup_rows_xyz(kx, ky, kz, grid, bd, MISSING_ROW)
         word = lax.bitcast_convert_type(jnp.where(valid, rows, NO_VISIT), U32)
         chord = lax.bitcast_convert_type((exit_ - enter).astype(F32), U32)
@@ -186,7 +187,7 @@ def walk_op(geometry, key_start, key_end, ray_valid, clipped_end, ray, seg_axis,
     out, overflow, envelope_ok = walk_rows(geometry, key_start, key_end, seg_axis, seg_kbeg, seg_kend, max_steps,
                                            params.exclude_origin, ~clipped_end, ray_valid, row_and_chord)
     visits = out.T                                  # [N, W]: row-major is ray order, the order of the adds
-    missing = jnp.any((visits & 0xFFFFFFFF) == np.uint64(np.uint32(np.int32(MISSING_ROW).view(np.uint32))))
+    missing = jnp.any((visits & 0xFFFFFFFF) == np.uint64(MISSING_ROW & 0xFFFFFFFF))
     bits = jnp.where(missing, int(MapError.MISSING_BLOCK), 0)
     bits = bits | jnp.where(jnp.any(overflow), int(MapError.WALK_OVERFLOW), 0)
     bits = jnp.where(envelope_ok, bits, int(MapError.NEEDS_ORDERED)).astype(jnp.int32)
@@ -210,8 +211,8 @@ def scatter_combine(operand, idx, updates, f):
     entries out of range dropped; updates [S] of operand's dtype, which f may ignore.
 
     `x.at[idx].apply(g)` does the same for an f that ignores its update, but materialises a placeholder
-    update array of S zeros; here any existing [S] array serves (for the miss op's three scatters of ~0.5 M
-    slots that is ~25 % of the op). It binds JAX's scatter primitive with the combiner (JAX-internal API); on
+    update array of S zeros; here any existing [S] array serves (the miss op, three scatters of ~0.5 M slots,
+    ran ~1/3 faster than with `.apply` on captured arguments). It binds JAX's scatter primitive with the combiner (JAX-internal API); on
     a JAX without it, the public `.apply` path gives the same values."""
     if _scatter_p is None:
         return operand.at[idx].apply(lambda v: f(v, None), mode="drop")

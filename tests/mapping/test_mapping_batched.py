@@ -11,6 +11,7 @@ import pytest
 from ftjax.mapping import LAYER_SPEC, MapParams, RayBatch, integrate, new_map, voxel_table
 from ftjax.mapping import api
 from ftjax.mapping.keys import point_to_key_np
+from ftjax.mapping.rowwalk import rows_per_ray_np
 
 P_NDT = MapParams()
 P_OCC = MapParams(ndt=False, ndt_tm=False)
@@ -295,7 +296,7 @@ def test_batch_bounds_cover_the_chunk_within_both_limits():
 
     def check(max_rows, expect_even):
         rows = np.zeros(Ch.n, np.int64)
-        rows[Ch.valid] = api.rows_per_ray_np(Ch.ks[Ch.valid], Ch.ke[Ch.valid], api.SEG_SLOTS)
+        rows[Ch.valid] = rows_per_ray_np(Ch.ks[Ch.valid], Ch.ke[Ch.valid], api.SEG_SLOTS)
         b = api._Driver.batch_bounds(Drv, Ch)
         assert b[0][0] == 0 and b[-1][1] == Ch.n and all(x[1] == y[0] for x, y in zip(b, b[1:]))
         sizes = np.array([b1 - b0 for b0, b1 in b])
