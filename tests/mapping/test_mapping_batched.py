@@ -56,13 +56,18 @@ def tables_close(a, b):
             assert np.array_equal(x, y), name
 
 
-def test_batched_equals_exact_for_batches_of_one_ray():
-    rays = scene_rays(20, seed=3)
-    a = voxel_table(integrate(new_map(P_NDT), rays, "exact", batch_size=64))
-    b = voxel_table(integrate(new_map(P_NDT), rays, "batched", batch_size=1))
+@pytest.mark.parametrize("p", [P_NDT, MapParams(ndt_tm=False), MapParams(traversal=False, sample_threshold=0)],
+                         ids=["ndt_tm", "ndt_om", "no_traversal_threshold_0"])
+def test_batched_equals_exact_for_batches_of_one_ray(p):
+    rays = scene_rays(240, seed=3)      # enough rays that bush voxels reach 3 samples and are passed again
+    a = voxel_table(integrate(new_map(p), rays, "exact", batch_size=64))
+    b = voxel_table(integrate(new_map(p), rays, "batched", batch_size=1))
     # every ray walks at least one voxel (length >= 0.4 m, no exclude-origin), so OHM's stale traversal
     # quirk never applies and all layers must agree bit for bit
     tables_equal(a, b)
+    if p == P_NDT:   # the scene exercises the NDT miss rule: without it (threshold never reached) occ differs
+        c = voxel_table(integrate(new_map(MapParams(sample_threshold=10**6)), rays, "exact", batch_size=64))
+        assert np.any(a["occ"] != c["occ"])
 
 
 def test_batched_equals_exact_for_disjoint_rays():
