@@ -383,3 +383,20 @@ def test_scatter_combine_applies_updates_in_index_order(internal, monkeypatch):
             v = np.float32(0) if want[i] == np.inf else want[i]
             want[i] = np.float32(v * half + u) if internal else np.float32(v + m)
     assert np.array_equal(got, want)
+
+
+def test_a_ray_beyond_the_walk_count_is_a_clear_error():
+    """A ray crossing more faces on one axis than a row walk counts (rowwalk.MAX_AXIS_STEPS, 100 km at 0.1 m) is
+    rejected before anything is allocated, naming the ray and the fix; the map passed in is unchanged."""
+    from ftjax.errors import InputError
+    from ftjax.mapping.rowwalk import MAX_AXIS_STEPS
+
+    p = MapParams(ndt=False, ndt_tm=False, ray_length_max=0.0)      # no clipping
+    half = 0.5 * (MAX_AXIS_STEPS + 5) * p.resolution      # both ends inside the key range (OHM's +-104 km)
+    o = np.array([[0.0, 0.0, 0.0], [-half, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    s = np.array([[1.0, 0.5, 0.2], [half, 0.0, 0.0], [0.0, 2.0, 0.1]])
+    rays = RayBatch(o, s, np.zeros(3, np.float32), np.zeros(3, np.uint8))
+    m = new_map(p, block_capacity=64)
+    with pytest.raises(InputError, match=r"ray 1 crosses .* ray_length_max"):
+        integrate(m, rays)
+    assert m.num_blocks == 0
