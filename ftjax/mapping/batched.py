@@ -105,19 +105,24 @@ def compact_sparse(mask, size: int):
     """Flat indices of the True entries of mask [S] (S a multiple of 32), ascending, padded with S to `size`;
     and their count (entries beyond `size` are dropped; the caller checks the count).
 
-    For sparse masks: the mask is packed into 32-bit words, and each output k finds its word by a binary
-    search over the words' running popcounts and its bit by a 5-step search inside the word. The cost is
-    ~S/32 word ops plus ~size * log2(S/32) gathers, with no prefix sum or scatter over all S entries (which
-    cost ~10 ns per entry on CPU)."""
+    For sparse masks: the mask is packed into 32-bit words; each non-empty word writes its index at its first
+    output slot (the running popcount before it) and a running maximum hands every output k its word; a 5-step
+    popcount search finds the bit inside the word. The cost is ~S/32 word ops plus ~size, with no prefix sum
+    or scatter over all S entries (which cost ~10 ns per entry on CPU), and ~2x faster than a binary search
+    over the running popcounts for every output."""
     s = mask.shape[0]
     nw = s // 32
     bits = mask.reshape(nw, 32).astype(U32) << jnp.arange(32, dtype=U32)
     word = jnp.sum(bits, axis=1, dtype=U32)                  # distinct bits: the sum is the OR
     cnt = lax.population_count(word).astype(jnp.int32)
     incl = jnp.cumsum(cnt)
+    excl = incl - cnt
     k = jnp.arange(size, dtype=jnp.int32)
-    w = jnp.minimum(jnp.searchsorted(incl, k, side="right").astype(jnp.int32), nw - 1)
-    rank = k - (incl[w] - cnt[w])
+    first = jnp.where(cnt > 0, excl, size)                  # distinct for the non-empty words
+    owner = jnp.zeros(size, jnp.int32).at[first].set(jnp.arange(nw, dtype=jnp.int32), mode="drop",
+                                                     unique_indices=True)
+    w = lax.cummax(owner, axis=0)
+    rank = k - excl[w]
     x = word[w]
     pos = jnp.zeros(size, jnp.int32)
     for width in (16, 8, 4, 2, 1):                          # the rank-th set bit of x
