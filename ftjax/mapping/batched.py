@@ -217,8 +217,8 @@ def scatter_combine(operand, idx, updates, f):
 
     `x.at[idx].apply(g)` does the same for an f that ignores its update, but materialises a placeholder
     update array of S zeros; here any existing [S] array serves (the miss op, three scatters of ~0.5 M slots,
-    ran ~1/3 faster than with `.apply` on captured arguments). It binds JAX's scatter primitive with the combiner (JAX-internal API); on
-    a JAX without it, the public `.apply` path gives the same values."""
+    ran ~1/3 faster than with `.apply` on captured arguments). It binds JAX's scatter primitive with the
+    combiner (JAX-internal API); on a JAX without it, the public `.apply` path gives the same values."""
     if _scatter_p is None:
         return operand.at[idx].apply(lambda v: f(v, None), mode="drop")
     jaxpr, consts = _reduction_jaxpr(f, _ShapedArray((), operand.dtype))

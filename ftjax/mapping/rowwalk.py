@@ -19,8 +19,9 @@ length in K1. Unseeded rows (row 0, so every one-row ray) are the ordered walk i
 The loop carries one int64 per row: three 20-bit step counts, a done bit and the axis whose crossing entered
 the current voxel (3: none, the ray's start voxel). Everything else is recomputed from them at each step: the
 enter range is that axis's crossing, the same value as the latest crossing (on a tie all tied crossings are
-equal), i.e. the previous visit's exit; a seeded row's first voxel was entered by its axis A. That keeps XLA's loop body at two fused kernels (carried state in several
-arrays costs one kernel and one copy per array and step, 2x slower on CPU). Keys and ranges are bit-identical
+equal), i.e. the previous visit's exit; a seeded row's first voxel was entered by its axis A. One carried
+array keeps XLA's loop body small (carried state in several arrays costs one kernel and one copy per array and
+step, 2x slower on CPU). Keys and ranges are bit-identical
 to the ordered walk's (tests/mapping/test_mapping_rowwalk.py).
 """
 from __future__ import annotations
@@ -59,9 +60,9 @@ def rows_per_ray_np(key_start, key_end, width: int) -> np.ndarray:
 def plan_rows_np(key_start, key_end, width: int, split=None):
     """Cut rays into rows of at most `width` visits (host numpy).
 
-    key_start, key_end: [N, 3] int voxel keys (or split: their `split_rays_np`, computed once). Returns (ray [R] int64: the ray of each row, rows in ray order;
-    axis [R] int32: the ray's dominant axis A; kbeg, kend [R] int32: the row holds the visits whose A step
-    count c_A is in [kbeg, kend)).
+    key_start, key_end: [N, 3] int voxel keys (or split: their `split_rays_np`, computed once). Returns
+    (ray [R] int64: the ray of each row, rows in ray order; axis [R] int32: the ray's dominant axis A; kbeg,
+    kend [R] int32: the row holds the visits whose A step count c_A is in [kbeg, kend)).
     K (A crossings per row) bounds a row's visits: a row spans at most K dt_A of range, in which the axis b
     crosses at most K dt_A / dt_b + 1 faces, and dt_A / dt_b = |dir_b| / |dir_A| < (D_b + 1) / (D_A - 1); so a
     row has at most K (1 + r) + 2 visits with r the sum of those bounds, and K = floor((width - 2) / (1 + r))
