@@ -118,9 +118,11 @@ def compact_sparse(mask, size: int):
     incl = jnp.cumsum(cnt)
     excl = incl - cnt
     k = jnp.arange(size, dtype=jnp.int32)
-    first = jnp.where(cnt > 0, excl, size)                  # distinct for the non-empty words
-    owner = jnp.zeros(size, jnp.int32).at[first].set(jnp.arange(nw, dtype=jnp.int32), mode="drop",
-                                                     unique_indices=True)
+    # each non-empty word's first output slot (distinct); the empty words get distinct slots >= size (dropped),
+    # so that the scatter's unique-indices promise holds for every index
+    wi = jnp.arange(nw, dtype=jnp.int32)
+    first = jnp.where(cnt > 0, excl, size + wi)
+    owner = jnp.zeros(size, jnp.int32).at[first].set(wi, mode="drop", unique_indices=True)
     w = lax.cummax(owner, axis=0)
     rank = k - excl[w]
     x = word[w]
@@ -218,7 +220,8 @@ def scatter_combine(operand, idx, updates, f):
     `x.at[idx].apply(g)` does the same for an f that ignores its update, but materialises a placeholder
     update array of S zeros; here any existing [S] array serves (the miss op, three scatters of ~0.5 M slots,
     ran ~1/3 faster than with `.apply` on captured arguments). It binds JAX's scatter primitive with the
-    combiner (JAX-internal API); on a JAX without it, the public `.apply` path gives the same values."""
+    combiner (JAX-internal API); on a JAX without it, the public `.apply` path gives the same values for an f
+    that ignores its update (the miss op's plain-miss combiners do)."""
     if _scatter_p is None:
         return operand.at[idx].apply(lambda v: f(v, None), mode="drop")
     jaxpr, consts = _reduction_jaxpr(f, _ShapedArray((), operand.dtype))
