@@ -53,19 +53,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-try:   # JAX-internal: a scatter with a combiner and caller-given updates (`scatter_combine`)
-    from jax._src.core import ShapedArray as _ShapedArray
-    from jax._src.lax.lax import _reduction_jaxpr
-    from jax._src.lax.slicing import scatter_p as _scatter_p
-except ImportError:   # pragma: no cover
-    _reduction_jaxpr = _scatter_p = None
-
 from . import rules
 from .blocks import dense_cells, lookup_rows, lookup_rows_xyz, rows_to_keys
 from .keys import voxel_centre
 from .layers import Layers
 from .params import MapParams, fdiv, no_fma
 from .rowwalk import ray_geometry, walk_rows
+from .scatter import ADD, scatter_combine
 from .visits import end_enter_range, walk_visits_impl
 from .walk import _geometry, _per_ray, reduce3
 
@@ -209,27 +203,6 @@ def unpack_visits(visits):
     return rows, chord
 
 
-_SCATTER_DIMS = lax.ScatterDimensionNumbers(update_window_dims=(), inserted_window_dims=(0,),
-                                            scatter_dims_to_operand_dims=(0,))
-
-
-def scatter_combine(operand, idx, updates, f):
-    """operand.at[idx] <- f(operand[idx], updates) one update after another, in index order; idx [S] int,
-    entries out of range dropped; updates [S] of operand's dtype, which f may ignore.
-
-    `x.at[idx].apply(g)` does the same for an f that ignores its update, but materialises a placeholder
-    update array of S zeros; here any existing [S] array serves (the miss op, three scatters of ~0.5 M slots,
-    ran ~1/3 faster than with `.apply` on captured arguments). It binds JAX's scatter primitive with the
-    combiner (JAX-internal API); on a JAX without it, the public `.apply` path gives the same values for an f
-    that ignores its update (the miss op's plain-miss combiners do)."""
-    if _scatter_p is None:
-        return operand.at[idx].apply(lambda v: f(v, None), mode="drop")
-    jaxpr, consts = _reduction_jaxpr(f, _ShapedArray((), operand.dtype))
-    return _scatter_p.bind(operand, idx[:, None], updates, update_jaxpr=jaxpr, update_consts=consts,
-                           dimension_numbers=_SCATTER_DIMS, indices_are_sorted=False, unique_indices=False,
-                           mode=lax.GatherScatterMode.FILL_OR_DROP)
-
-
 @partial(jax.jit, static_argnames=("params", "ndt_slots"), donate_argnames=("occ", "miss", "trav"))
 def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray, start, end, block_coords,
             params: MapParams, ndt_slots: int):
@@ -280,17 +253,21 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray
     m_val, zero, one = np.float32(params.miss_value), np.float32(0.0), np.uint32(1)
 
     def apply(occ, miss, trav, prior):
-        # Every visit gets the plain miss (an unobserved voxel's first miss sets v = m, as OHM): one scatter per
-        # layer over one index array, each in ray order, so a voxel only missed gets exactly the sequential (OHM
-        # CPU) value. A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only):
+        # Every visit gets the plain miss (an unobserved voxel's first miss sets v = m, as OHM): one scatter over
+        # one index array, in ray order, so a voxel only missed gets exactly the sequential (OHM CPU) value. A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only):
         # those voxels are then set back to their prior value and get their NDT increments, in ray order.
         # The barrier keeps the prior-value gathers ahead of the in-place scatters (else XLA copies the layers).
         occ, miss, prior = lax.optimization_barrier((occ, miss, prior))
-        occ = scatter_combine(occ, r, chord, lambda v, _: jnp.where(v == np.inf, zero, v) + m_val)
+        # one variadic scatter for all the layers; the chords and rows serve as the combiners' ignored updates
+        layers, updates, fns = [occ], [chord], [lambda v, _: jnp.where(v == np.inf, zero, v) + m_val]
         if params.ndt_tm:
-            miss = scatter_combine(miss, r, r, lambda v, _: v + one)
+            layers, updates, fns = layers + [miss], updates + [r], fns + [lambda v, _: v + one]
         if params.traversal:
-            trav = trav.at[r].add(chord, mode="drop")
+            layers, updates, fns = layers + [trav], updates + [chord], fns + [ADD]
+        out = scatter_combine(layers, r, updates, fns)
+        occ = out[0]
+        miss = out[1] if params.ndt_tm else miss
+        trav = out[-1] if params.traversal else trav
         if ndt:
             occ = occ.at[nrow].set(prior[0], mode="drop").at[nrow].add(d_k, mode="drop")
             if params.ndt_tm:

@@ -353,36 +353,43 @@ def test_compact_sparse_matches_flatnonzero(density):
         assert np.all(idx[k:] == s)
 
 
-@pytest.mark.parametrize("internal", [True, False])
-def test_scatter_combine_applies_updates_in_index_order(internal, monkeypatch):
-    """`scatter_combine` (the miss op's three scatters) against a sequential numpy loop: duplicate indices
-    combined one after another in index order, out-of-range indices dropped. internal: a combiner that uses its
-    update non-commutatively (so the order shows); else the public `.apply` fallback for a JAX without the
-    internal primitive, with OHM's plain miss, which ignores the update (so only the count of applications
-    shows)."""
-    from ftjax.mapping import batched as B
+@pytest.mark.parametrize("variadic", [True, False])
+def test_scatter_combine_applies_updates_in_index_order(variadic, monkeypatch):
+    """`scatter.scatter_combine` (the miss op's one scatter into occupancy, miss count and traversal) against a
+    sequential numpy loop: three layers of two dtypes at the same indices, duplicates combined one after another in
+    index order, out-of-range indices dropped. variadic: the one-scatter primitive, with a combiner that uses its
+    update non-commutatively (so the order shows); else the public per-layer fallback for a JAX without it, with
+    OHM's plain miss, which ignores its update (so only the count of applications shows)."""
+    from ftjax.mapping import scatter as S
 
-    if not internal:
-        monkeypatch.setattr(B, "_scatter_p", None)
+    if not variadic:
+        monkeypatch.setattr(S, "_multi_scatter_p", None)
     rng = np.random.default_rng(3)
-    op = rng.normal(size=50).astype(np.float32)
-    op[[3, 7]] = np.inf
+    occ = rng.normal(size=50).astype(np.float32)
+    occ[[3, 7]] = np.inf
+    miss = rng.integers(0, 5, 50).astype(np.uint32)
+    trav = rng.normal(size=50).astype(np.float32)
     idx = rng.integers(0, 60, 400).astype(np.uint32)           # >= 50: dropped
     idx[:4] = [3, 3, 7, np.uint32(0xFFFFFFFF)]
     upd = rng.normal(size=400).astype(np.float32)
     half, m = np.float32(0.5), np.float32(-0.4)
 
-    def f(v, u):
+    def f_occ(v, u):
         v = jnp.where(v == np.inf, np.float32(0), v)
-        return v * half + u if internal else v + m
+        return v * half + u if variadic else v + m
 
-    got = np.asarray(B.scatter_combine(jnp.asarray(op), jnp.asarray(idx), jnp.asarray(upd), f))
-    want = op.copy()
+    got = S.scatter_combine((jnp.asarray(occ), jnp.asarray(miss), jnp.asarray(trav)), jnp.asarray(idx),
+                            (jnp.asarray(upd), jnp.asarray(idx), jnp.asarray(upd)),
+                            (f_occ, lambda v, _: v + np.uint32(1), S.ADD))
+    want = [occ.copy(), miss.copy(), trav.copy()]
     for i, u in zip(idx, upd):
-        if i < len(want):
-            v = np.float32(0) if want[i] == np.inf else want[i]
-            want[i] = np.float32(v * half + u) if internal else np.float32(v + m)
-    assert np.array_equal(got, want)
+        if i < 50:
+            v = np.float32(0) if want[0][i] == np.inf else want[0][i]
+            want[0][i] = np.float32(v * half + u) if variadic else np.float32(v + m)
+            want[1][i] += 1
+            want[2][i] = np.float32(want[2][i] + u)
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and np.array_equal(np.asarray(g), w)
 
 
 def test_a_ray_beyond_the_walk_count_is_a_clear_error():
