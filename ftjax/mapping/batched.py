@@ -59,7 +59,7 @@ from .keys import voxel_centre
 from .layers import Layers
 from .params import MapParams, fdiv, no_fma
 from .rowwalk import ray_geometry, walk_rows
-from .scatter import ADD, scatter_combine
+from .scatter import ADD, SET, scatter_combine
 from .visits import end_enter_range, walk_visits_impl
 from .walk import _geometry, _per_ray, reduce3
 
@@ -269,9 +269,11 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray
         miss = out[1] if params.ndt_tm else miss
         trav = out[-1] if params.traversal else trav
         if ndt:
-            occ = occ.at[nrow].set(prior[0], mode="drop").at[nrow].add(d_k, mode="drop")
-            if params.ndt_tm:
-                miss = miss.at[nrow].set(prior[1], mode="drop").at[nrow].add(m_k.astype(U32), mode="drop")
+            layers, prior, inc = ((occ, miss), prior, (d_k, m_k.astype(U32))) if params.ndt_tm else \
+                ((occ,), prior[:1], (d_k,))
+            layers = scatter_combine(layers, nrow, prior, [SET] * len(layers))
+            layers = scatter_combine(layers, nrow, inc, [ADD] * len(layers))
+            occ, miss = layers if params.ndt_tm else (layers[0], miss)
         return occ, miss, trav
 
     # a failed op (or one after a failed op) changes nothing

@@ -23,11 +23,13 @@ try:
 except ImportError:   # pragma: no cover
     Primitive = None
 
-ADD = "add"           # a combiner name: old + update (the public fallback uses `.at[].add`)
+ADD = "add"           # combiner names: old + update, and the update (the public fallback uses `.at[].add` / `.set`)
+SET = "set"
+_NAMED = {ADD: lambda v, u: v + u, SET: lambda v, u: u}
 
 
 def _combine(fn):
-    return (lambda v, u: v + u) if fn == ADD else fn
+    return _NAMED.get(fn, fn) if isinstance(fn, str) else fn
 
 
 if Primitive is not None:
@@ -67,12 +69,17 @@ def scatter_combine(operands, idx, updates, fns):
     """operands[i].at[idx] <- fns[i](operands[i][idx], updates[i]), one update after another in index order, for
     every i at once. operands: tuple of [C] arrays; idx: [S] int32 / uint32, entries out of range dropped; updates:
     tuple of [S] arrays of the operands' dtypes (an array that fns[i] ignores serves as a placeholder, so none is
-    materialised); fns: per operand, a scalar combiner (v, u) -> v' or ADD. Returns the tuple of updated operands.
+    materialised); fns: per operand, a scalar combiner (v, u) -> v', or ADD / SET. Returns the tuple of updated
+    operands.
 
-    The public fallback (no variadic primitive) is valid for ADD and combiners that ignore their update."""
+    The public fallback (no variadic primitive) is valid for ADD, SET and combiners that ignore their update."""
     operands, updates, fns = tuple(operands), tuple(updates), tuple(fns)
     if _multi_scatter_p is None:
-        return tuple(x.at[idx].add(u, mode="drop") if f == ADD else x.at[idx].apply(lambda v, f=f: f(v, None),
-                                                                                     mode="drop")
-                     for x, u, f in zip(operands, updates, fns))
+        def one(x, u, f):
+            if f == ADD:
+                return x.at[idx].add(u, mode="drop")
+            if f == SET:
+                return x.at[idx].set(u, mode="drop")
+            return x.at[idx].apply(lambda v: f(v, None), mode="drop")
+        return tuple(one(x, u, f) for x, u, f in zip(operands, updates, fns))
     return tuple(_multi_scatter_p.bind(*operands, jnp.asarray(idx)[:, None], *updates, fns=fns))

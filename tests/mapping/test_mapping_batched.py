@@ -356,8 +356,8 @@ def test_compact_sparse_matches_flatnonzero(density):
 @pytest.mark.parametrize("variadic", [True, False])
 def test_scatter_combine_applies_updates_in_index_order(variadic, monkeypatch):
     """`scatter.scatter_combine` (the miss op's one scatter into occupancy, miss count and traversal) against a
-    sequential numpy loop: three layers of two dtypes at the same indices, duplicates combined one after another in
-    index order, out-of-range indices dropped. variadic: the one-scatter primitive, with a combiner that uses its
+    sequential numpy loop: four layers of two dtypes at the same indices (the combiners of the plain miss, ADD and
+    SET), duplicates combined one after another in index order, out-of-range indices dropped. variadic: the one-scatter primitive, with a combiner that uses its
     update non-commutatively (so the order shows); else the public per-layer fallback for a JAX without it, with
     OHM's plain miss, which ignores its update (so only the count of applications shows)."""
     from ftjax.mapping import scatter as S
@@ -378,16 +378,20 @@ def test_scatter_combine_applies_updates_in_index_order(variadic, monkeypatch):
         v = jnp.where(v == np.inf, np.float32(0), v)
         return v * half + u if variadic else v + m
 
-    got = S.scatter_combine((jnp.asarray(occ), jnp.asarray(miss), jnp.asarray(trav)), jnp.asarray(idx),
-                            (jnp.asarray(upd), jnp.asarray(idx), jnp.asarray(upd)),
-                            (f_occ, lambda v, _: v + np.uint32(1), S.ADD))
-    want = [occ.copy(), miss.copy(), trav.copy()]
+    order = np.arange(400, dtype=np.uint32)                  # SET: the last update of an index wins
+    got = S.scatter_combine((jnp.asarray(occ), jnp.asarray(miss), jnp.asarray(trav), jnp.asarray(miss)),
+                            jnp.asarray(idx), (jnp.asarray(upd), jnp.asarray(idx), jnp.asarray(upd), jnp.asarray(order)),
+                            (f_occ, lambda v, _: v + np.uint32(1), S.ADD, S.SET))
+    want = [occ.copy(), miss.copy(), trav.copy(), miss.copy()]
     for i, u in zip(idx, upd):
         if i < 50:
             v = np.float32(0) if want[0][i] == np.inf else want[0][i]
             want[0][i] = np.float32(v * half + u) if variadic else np.float32(v + m)
             want[1][i] += 1
             want[2][i] = np.float32(want[2][i] + u)
+    for k, i in enumerate(idx):
+        if i < 50:
+            want[3][i] = k
     for g, w in zip(got, want):
         assert g.dtype == w.dtype and np.array_equal(np.asarray(g), w)
 
