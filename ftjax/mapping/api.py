@@ -460,11 +460,14 @@ class _Driver:
             return err
         if kind == "hit":
             ray = _padder(next_pow2(len(rows), MIN_ROWS))(rows.astype(np.int32), -1)
-            m = ch.on(self.main)
-            _count_compile(self.acc, "hit_op", C, len(ray), ch.pad_to, self.lk.sig, p)
-            self.layers, err = B.hit_op(L, err, ray, m["start"], m["end"], m["ks"], m["ke"], m["has_hit"],
-                                        m["intensity"], m["sec_key"], m["sec_range"], m["has_sec"], self.lk.grid,
-                                        params=p)
+            w = ch.on(self.helper or self.main)
+            _count_compile(self.acc, "hit_prep_op", len(ray), ch.pad_to, self.lk.sig, p)
+            prep = B.hit_prep_op(ray, w["start"], w["end"], w["ks"], w["ke"], w["has_hit"], w["intensity"],
+                                 w["sec_key"], w["sec_range"], w["has_sec"], self.lk.walk_grid, params=p)
+            if self.helper is not None:
+                prep = jax.device_put(prep, self.main)
+            _count_compile(self.acc, "hit_op", C, len(ray), p)
+            self.layers, err = B.hit_op(L, err, *prep, params=p)
             return err
         # exact
         n = next_pow2(len(rows), MIN_ROWS)

@@ -254,8 +254,9 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray
 
     def apply(occ, miss, trav, prior):
         # Every visit gets the plain miss (an unobserved voxel's first miss sets v = m, as OHM): one scatter over
-        # one index array, in ray order, so a voxel only missed gets exactly the sequential (OHM CPU) value. A voxel's visits all need the NDT rule or none do (it depends on the pre-op state only):
-        # those voxels are then set back to their prior value and get their NDT increments, in ray order.
+        # one index array, in ray order, so a voxel only missed gets exactly the sequential (OHM CPU) value. A
+        # voxel's visits all need the NDT rule or none do (it depends on the pre-op state only): those voxels are
+        # then set back to their prior value and get their NDT increments, in ray order.
         # The barrier keeps the prior-value gathers ahead of the in-place scatters (else XLA copies the layers).
         occ, miss, prior = lax.optimization_barrier((occ, miss, prior))
         # one variadic scatter for all the layers; the chords and rows serve as the combiners' ignored updates
@@ -330,22 +331,20 @@ def _sample_entry(start, end, key_start, key_end, params: MapParams):
     return jnp.where(walked, end_enter_range(t0, dt, D), fallback)
 
 
-def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry, params: MapParams) -> Layers:
+def _hits(L: Layers, ok, h, params: MapParams) -> Layers:
+    """h: `hit_prep_op`'s sample arrays, sorted by layer row."""
     C = L.occ.shape[0]
     res = params.resolution
-    skey = jnp.where(has_hit & ok, rows_h, C)
-    order, sk = stable_order(skey)
-    active = sk < C
+    sk = h["row"]
+    active = (sk < C) & ok
     first, last, seg_start, k = _segments(sk, active)
     r = jnp.minimum(sk, C - 1)
-    st, en, ke = start[order], end[order], key_end[order]
+    st, en, centre, z = h["start"], h["end"], h["centre"], h["z"]
     kf = k.astype(F64)
 
     v0 = jnp.maximum(L.occ[r], params.vmin)       # misses leave occupancy unclamped (see miss_op)
     n0 = L.count[r]
     coord0 = L.mean_coord[r]
-    centre = voxel_centre(ke, params)
-    z = en - centre                                              # voxel-local sample, f64
     m0 = rules.mean_decode(coord0, res)
     reset = (n0 == 0) | ((v0 < params.reinit_value) & (n0 >= params.reinit_count)) if params.ndt else \
         jnp.zeros(n0.shape, bool)
@@ -393,7 +392,7 @@ def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry,
             out["hit"] = L.hit.at[lrow].set(h_new, mode="drop")
             out["miss"] = L.miss.at[lrow].set(m_new, mode="drop")
             # intensity prior
-            it = intensity[order].astype(F64)
+            it = h["intensity"].astype(F64)
             I0 = L.imean[r].astype(F64)
             Ik = I0 + jnp.where(later, _seg_excl(it - I0, seg_start) * inv_ck, 0.0)
             dl = Ik - it
@@ -401,7 +400,7 @@ def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry,
             E0 = jnp.where(c0 == 0, float(params.init_intensity_cov), c0 * L.icov[r].astype(F64))
             ic_prior = jnp.where(later, ((E0 + _seg_excl(term, seg_start)) * inv_ck).astype(F32), L.icov[r])
             im_prior = jnp.where(later, Ik.astype(F32), L.imean[r])
-            im, ic = rules.intensity_on_hit(im_prior, ic_prior, v_prior, intensity[order], n_prior, params)
+            im, ic = rules.intensity_on_hit(im_prior, ic_prior, v_prior, h["intensity"], n_prior, params)
             out["imean"] = L.imean.at[lrow].set(im, mode="drop")
             out["icov"] = L.icov.at[lrow].set(ic, mode="drop")
 
@@ -411,21 +410,19 @@ def _hits(L: Layers, ok, rows_h, has_hit, start, end, key_end, intensity, entry,
     out["mean_coord"] = L.mean_coord.at[lrow].set(rules.mean_encode(mu_new, res), mode="drop")
     out["count"] = L.count.at[lrow].set((ck + 1.0).astype(U32), mode="drop")
     if params.traversal:
-        tr = (_ray_length(st, en) - entry[order]).astype(F32)
-        out["trav"] = L.trav.at[hrow].add(tr, mode="drop")
+        out["trav"] = L.trav.at[hrow].add(h["trav"], mode="drop")
     return L.replace(occ=occ, **out)
 
 
-def _secondaries(sec, ok, rows_s, has_sec, rng):
-    """sec: the (sec_m2, sec_range_q, sec_count) layers; returns them updated."""
+def _secondaries(sec, ok, sk, rng):
+    """sec: the (sec_m2, sec_range_q, sec_count) layers; sk, rng [H]: the secondary samples' layer rows and ranges
+    (m), sorted by row (`hit_prep_op`). Returns the layers updated."""
     sec_m2, sec_range_q, sec_count = sec
     C = sec_m2.shape[0]
-    skey = jnp.where(has_sec & ok, rows_s, C)
-    order, sk = stable_order(skey)
-    active = sk < C
+    active = (sk < C) & ok
     _, last, seg_start, k = _segments(sk, active)
     r = jnp.minimum(sk, C - 1)
-    rr = jnp.minimum(rng[order], (65535 - 1) / 1000.0)
+    rr = jnp.minimum(rng, (65535 - 1) / 1000.0)
     n0 = sec_count[r].astype(F64)
     q0 = sec_range_q[r]
     mean0 = fdiv(q0.astype(F64), 1000.0)
@@ -446,33 +443,59 @@ def _secondaries(sec, ok, rows_s, has_sec, rng):
             sec_count.at[lrow].set(cnt, mode="drop"))
 
 
-@partial(jax.jit, static_argnames=("params",), donate_argnames=("layers",))
-def hit_op(layers: Layers, err, ray, start, end, key_start, key_end, has_hit, intensity, sec_key, sec_range, has_sec,
-           grid, params: MapParams):
-    """All hits (and secondary samples) of one batch, grouped by voxel.
+NO_ROW = np.iinfo(np.int32).max     # hit_prep_op's row of a slot without a sample: sorts last, beyond every layer
+
+
+@partial(jax.jit, static_argnames=("params",))
+def hit_prep_op(ray, start, end, key_start, key_end, has_hit, intensity, sec_key, sec_range, has_sec, grid,
+                params: MapParams):
+    """The state-free half of the hit phase, so the driver can run it on the walking device: look up every
+    sample's layer row, sort the batch's samples by it (stable, so in ray order within a voxel) and compute what
+    the hit rules need in that order.
 
     ray: [H] int32, the batch's chunk rays in order (-1: padding). The chunk's rays, P of them: start, end
     [3, P] float64; key_start, key_end, sec_key [3, P] int32; has_hit, has_sec [P] bool; intensity [P] float32;
-    sec_range [P] float64. Returns (layers, err)."""
-    C = layers.occ.shape[0]
+    sec_range [P] float64. grid: the chunk's lookup (`DenseGrid` or `LookupGrid` device_args()).
+    Returns (prep, bits): prep a dict of [H] arrays sorted by row ("row" int32, NO_ROW without a sample;
+    "start", "end" [H, 3] float64 m; "centre", "z" [H, 3] float64: the sample voxel's centre and the sample
+    relative to it; "intensity" float32; "trav" float32: the sample voxel's traversal, |end - start| minus the
+    ray's entry range into it; with secondary samples, "sec_row" and "sec_range" sorted by their own row and
+    "any_sec" []); bits [] int32: MISSING_BLOCK when a sample's block is not in the grid.
+    """
     bd = int(params.block_dim)
     r = jnp.maximum(ray, 0)
     start, end, key_start, key_end, sec_key = (take_columns(x, r).T for x in (start, end, key_start, key_end, sec_key))
     has_hit, has_sec = has_hit[r] & (ray >= 0), has_sec[r] & (ray >= 0)
-    intensity, sec_range = intensity[r], sec_range[r]
-    rows_h, found_h = lookup_rows(key_end, grid, bd, C)
-    rows_s, found_s = lookup_rows(sec_key, grid, bd, C)
+    rows_h, found_h = lookup_rows(key_end, grid, bd, NO_ROW)
     bad = jnp.any(has_hit & ~found_h)
+    order, sk = stable_order(jnp.where(has_hit, rows_h, NO_ROW))
+    st, en, ke = start[order], end[order], key_end[order]
+    centre = voxel_centre(ke, params)
+    prep = {"row": sk, "start": st, "end": en, "centre": centre, "z": en - centre,   # voxel-local sample, f64
+            "intensity": intensity[r][order]}
+    if params.traversal:
+        entry = _sample_entry(start, end, key_start, key_end, params)
+        prep["trav"] = (_ray_length(st, en) - entry[order]).astype(F32)
     if params.secondary:
+        rows_s, found_s = lookup_rows(sec_key, grid, bd, NO_ROW)
         bad = bad | jnp.any(has_sec & ~found_s)
-    err_out = (err | jnp.where(bad, int(MapError.MISSING_BLOCK), 0)).astype(jnp.int32)
+        order_s, prep["sec_row"] = stable_order(jnp.where(has_sec, rows_s, NO_ROW))
+        prep["sec_range"] = sec_range[r][order_s]
+        prep["any_sec"] = jnp.any(has_sec)
+    return prep, jnp.where(bad, int(MapError.MISSING_BLOCK), 0).astype(jnp.int32)
+
+
+@partial(jax.jit, static_argnames=("params",), donate_argnames=("layers",))
+def hit_op(layers: Layers, err, prep, prep_bits, params: MapParams):
+    """All hits (and secondary samples) of one batch, grouped by voxel: `hit_prep_op`'s (prep, prep_bits) applied
+    to the layers. Returns (layers, err)."""
+    err_out = (err | prep_bits).astype(jnp.int32)
     ok = err_out == 0
-    layers = _hits(layers, ok, rows_h, has_hit, start, end, key_end, intensity,
-                   _sample_entry(start, end, key_start, key_end, params), params)
+    layers = _hits(layers, ok, prep, params)
     if params.secondary:
-        # single-return sensors have no secondary samples: skip the sort and the ~40 kernels at run time
+        # single-return sensors have no secondary samples: skip the ~40 kernels at run time
         sec = (layers.sec_m2, layers.sec_range_q, layers.sec_count)
-        sec = lax.cond(jnp.any(has_sec & ok), lambda L: _secondaries(L, ok, rows_s, has_sec, sec_range),
+        sec = lax.cond(prep["any_sec"] & ok, lambda L: _secondaries(L, ok, prep["sec_row"], prep["sec_range"]),
                        lambda L: L, sec)
         layers = layers.replace(sec_m2=sec[0], sec_range_q=sec[1], sec_count=sec[2])
     return layers, err_out

@@ -326,8 +326,8 @@ def test_batched_compiles_a_few_shapes_once():
     p = MapParams(block_dim=4, hit_prob=0.91)
     rays = scene_rays(300, seed=9, spread=2.5)
     first = integrate(new_map(p, block_capacity=4096), rays, "batched", batch_size=128)
-    # segment miss op + hit op + block marks, each in one shape for this scene
-    assert 1 <= first.stats.compiles <= 4, first.stats
+    # ray geometry, segment walk, miss op, hit prep, hit op, block marks: each in one shape for this scene
+    assert 1 <= first.stats.compiles <= 6, first.stats
     again = integrate(new_map(p, block_capacity=4096), rays, "batched", batch_size=128)
     assert again.stats.compiles == 0 and again.stats.batches == first.stats.batches
     tables_equal(voxel_table(first), voxel_table(again))
