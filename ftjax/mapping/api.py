@@ -622,10 +622,10 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
     t0 = time.perf_counter()
     chunk = max(CHUNK_RAYS // bs, 1) * bs
     # A software pipeline over chunks: chunk k+1 is filtered, block-walked, planned (state-free work, on the
-    # walking device), allocated and queued while the main device still applies chunk k; chunk k's error words
-    # are read only then.
-    pending = None
-    for c0 in range(0, n, chunk):
+    # walking device) and its blocks allocated while the devices still apply chunks k and k-1 (so the host's
+    # allocation never leaves them idle); it is queued behind chunk k before chunk k-1's error words are read.
+
+    def prepare(c0):
         ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p, first=c0, device=drv.helper,
                     pad_to=chunk if ordering == "batched" else 0)
         stats["rays_integrated"] += int(ch.valid.sum())
@@ -635,9 +635,16 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
         stats["secondary"] += int(ch.has_sec.sum())
         batches = [drv.plan_batch(ch, b0, b1) for b0, b1 in drv.batch_bounds(ch)]
         stats["batches"] += len(batches)
-        lk = drv.use_chunk(*drv.predict_chunk(ch))
+        return ch, batches, drv.use_chunk(*drv.predict_chunk(ch))
+
+    pending = None
+    starts = list(range(0, n, chunk))
+    nxt = prepare(starts[0])
+    for k in range(len(starts)):
+        ch, batches, lk = nxt
         # queued behind the previous chunk before its error words are read, chained on its last one
         cur = drv.dispatch(_Pending(ch, batches, lk, pending.errs[-1] if pending else np.int32(0)), 0)
+        nxt = prepare(starts[k + 1]) if k + 1 < len(starts) else None
         if pending is not None:
             drv.finish(pending, after=cur)
             if bar is not None:
