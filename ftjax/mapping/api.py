@@ -7,14 +7,15 @@ Per chunk of rays (host, vectorised numpy around a few jitted calls):
      needed, logged and counted) and build the chunk's lookup: a dense box of block slots (`DenseGrid`, one
      gather per visit) or, for rays kilometres apart, the compressed `LookupGrid`;
   3. per batch, dispatch the device ops of the ordering (`batched`: `walk_op` + `miss_op` on segment rows,
-     then one `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky error word
-     from op to op and from chunk to chunk;
-  4. read a chunk's error words only after the next chunk went through 1-3 (a software pipeline: the devices
-     never wait for the host between chunks). If op i failed (a visit in a block the block walk did not
-     predict, which only happens where the two walks disagree at a block corner; a walk or NDT-slot overflow;
-     segment rows outside the seed's envelope), ops < i are applied and ops >= i changed nothing, nor did the
-     next chunk's (they received the error word): allocate what is missing (or enlarge the capacity, or
-     re-plan the rays), redo from op i, then the next chunk. Nothing is ever dropped silently.
+     then `hit_prep_op` + `hit_op`; `exact`: one `exact_op` = walk + `exact.apply_exact`), chaining a sticky
+     error word from op to op and from chunk to chunk;
+  4. read a chunk's error words only after the next chunk was dispatched and the one after it went through
+     1-2 (a software pipeline: the devices never wait for the host between chunks). If op i failed (a visit in
+     a block the block walk did not predict, which only happens where the two walks disagree at a block
+     corner; a walk or NDT-slot overflow; segment rows outside the seed's envelope), ops < i are applied and
+     ops >= i changed nothing, nor did the next chunk's (they received the error word): allocate what is
+     missing (or enlarge the capacity, or re-plan the rays), redo from op i, then the next chunk. Nothing is
+     ever dropped silently.
 
 Walk lengths are known on the host, so each ray gets the segment rows it needs (`plan_segments`,
 `rowwalk.plan_rows_np`: rows of at most SEG_SLOTS visits, row counts padded to one of SEG_ROW_BUCKETS; a batch
@@ -24,8 +25,8 @@ MapStats.compiles and logged.
 
 Devices: everything that reads no map state (the ray filter, the block walk of 2, `walk_op`) runs on a second
 CPU device when JAX has one (`helper_device`; `ftjax.runtime.configure_cpu`, which the CLI calls), so that it
-overlaps the map updates on the first. The result is identical with one device (tested), which is what a GPU
-uses.
+overlaps the map updates on the first. The result is identical with one device (tested), which is
+what a GPU uses.
 """
 from __future__ import annotations
 
@@ -460,12 +461,10 @@ class _Driver:
             return err
         if kind == "hit":
             ray = _padder(next_pow2(len(rows), MIN_ROWS))(rows.astype(np.int32), -1)
-            w = ch.on(self.helper or self.main)
+            m = ch.on(self.main)
             _count_compile(self.acc, "hit_prep_op", len(ray), ch.pad_to, self.lk.sig, p)
-            prep = B.hit_prep_op(ray, w["start"], w["end"], w["ks"], w["ke"], w["has_hit"], w["intensity"],
-                                 w["sec_key"], w["sec_range"], w["has_sec"], self.lk.walk_grid, params=p)
-            if self.helper is not None:
-                prep = jax.device_put(prep, self.main)
+            prep = B.hit_prep_op(ray, m["start"], m["end"], m["ks"], m["ke"], m["has_hit"], m["intensity"],
+                                 m["sec_key"], m["sec_range"], m["has_sec"], self.lk.grid, params=p)
             _count_compile(self.acc, "hit_op", C, len(ray), p)
             self.layers, err = B.hit_op(L, err, *prep, params=p)
             return err

@@ -13,8 +13,8 @@ A batch is applied by a few jitted device ops that the host driver (`api.py`) ch
    add the increments in ray order, so a voxel that is only missed in a batch gets exactly the sequential
    (OHM CPU) value. Rows whose seed is outside the placement's proven envelope (never seen on real rays) are
    redone with one unseeded row per ray in power-of-two widths: the ordered walk itself.
-2. `hit_op` once per batch: the batch's samples sorted by sample voxel (stable, so ray order within a voxel),
-   skipping the secondary-sample pass at run time when the batch has none.
+2. `hit_prep_op` (state-free) then `hit_op` once per batch: the batch's samples sorted by sample voxel (stable,
+   so ray order within a voxel), skipping the secondary-sample pass at run time when the batch has none.
    Every sample's *prior* state (mean, covariance, intensity statistics, count) is computed in closed form from
    segmented exclusive prefix sums in voxel-local float64 coordinates:
      mean        mu_k = m0 + Σ_{j<k} (z_j - m0) / c_k                  (unquantised inside the group)
@@ -449,9 +449,10 @@ NO_ROW = np.iinfo(np.int32).max     # hit_prep_op's row of a slot without a samp
 @partial(jax.jit, static_argnames=("params",))
 def hit_prep_op(ray, start, end, key_start, key_end, has_hit, intensity, sec_key, sec_range, has_sec, grid,
                 params: MapParams):
-    """The state-free half of the hit phase, so the driver can run it on the walking device: look up every
-    sample's layer row, sort the batch's samples by it (stable, so in ray order within a voxel) and compute what
-    the hit rules need in that order.
+    """The state-free half of the hit phase: look up every sample's layer row, sort the batch's samples by it
+    (stable, so in ray order within a voxel) and compute what the hit rules need in that order. A program of its
+    own: compiled apart from `hit_op`'s layer updates, the NDT-TM mapper used ~5 % less CPU time than with one
+    op doing both (one core, one device, 300k bench rays, measured alternately).
 
     ray: [H] int32, the batch's chunk rays in order (-1: padding). The chunk's rays, P of them: start, end
     [3, P] float64; key_start, key_end, sec_key [3, P] int32; has_hit, has_sec [P] bool; intensity [P] float32;

@@ -357,9 +357,10 @@ def test_compact_sparse_matches_flatnonzero(density):
 def test_scatter_combine_applies_updates_in_index_order(variadic, monkeypatch):
     """`scatter.scatter_combine` (the miss op's one scatter into occupancy, miss count and traversal) against a
     sequential numpy loop: four layers of two dtypes at the same indices (the combiners of the plain miss, ADD and
-    SET), duplicates combined one after another in index order, out-of-range indices dropped. variadic: the one-scatter primitive, with a combiner that uses its
-    update non-commutatively (so the order shows); else the public per-layer fallback for a JAX without it, with
-    OHM's plain miss, which ignores its update (so only the count of applications shows)."""
+    SET), duplicates combined one after another in index order, out-of-range indices dropped. variadic: the
+    one-scatter primitive, with a combiner that uses its update non-commutatively (so the order shows); else the
+    public per-layer fallback for a JAX without it, with OHM's plain miss, which ignores its update (so only the
+    count of applications shows)."""
     from ftjax.mapping import scatter as S
 
     if not variadic:
@@ -379,9 +380,9 @@ def test_scatter_combine_applies_updates_in_index_order(variadic, monkeypatch):
         return v * half + u if variadic else v + m
 
     order = np.arange(400, dtype=np.uint32)                  # SET: the last update of an index wins
-    got = S.scatter_combine((jnp.asarray(occ), jnp.asarray(miss), jnp.asarray(trav), jnp.asarray(miss)),
-                            jnp.asarray(idx), (jnp.asarray(upd), jnp.asarray(idx), jnp.asarray(upd), jnp.asarray(order)),
-                            (f_occ, lambda v, _: v + np.uint32(1), S.ADD, S.SET))
+    layers = tuple(jnp.asarray(x) for x in (occ, miss, trav, miss))
+    updates = tuple(jnp.asarray(x) for x in (upd, idx, upd, order))
+    got = S.scatter_combine(layers, jnp.asarray(idx), updates, (f_occ, lambda v, _: v + np.uint32(1), S.ADD, S.SET))
     want = [occ.copy(), miss.copy(), trav.copy(), miss.copy()]
     for i, u in zip(idx, upd):
         if i < 50:
