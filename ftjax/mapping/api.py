@@ -25,8 +25,8 @@ MapStats.compiles and logged.
 
 Devices: everything that reads no map state (the ray filter, the block walk of 2, `walk_op`) runs on a second
 CPU device when JAX has one (`helper_device`; `ftjax.runtime.configure_cpu`, which the CLI calls), so that it
-overlaps the map updates on the first. The result is identical with one device (tested), which is
-what a GPU uses.
+overlaps the map updates on the first. The result is identical with one device (tested), which is what a GPU
+uses.
 """
 from __future__ import annotations
 

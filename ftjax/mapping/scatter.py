@@ -7,8 +7,8 @@ arguments, one core: ~2.5 ms against ~3.4 ms for the three scatters.
 
 JAX exposes only single-operand scatters, so the variadic one is a small primitive lowered to `stablehlo.scatter`
 here (`jax.extend` / `jax.interpreters.mlir` API). Where that API is missing, the same values come from one public
-`.at[].apply` per layer (valid for combiners that ignore their update, as the miss op's plain-miss rules do; the
-traversal add uses `.at[].add`).
+`.at[]` update per layer: `.add` / `.set` for ADD / SET, `.apply` for combiners that ignore their update (as the
+miss op's plain-miss rules do).
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ _NAMED = {ADD: lambda v, u: v + u, SET: lambda v, u: u}
 
 
 def _combine(fn):
-    return _NAMED.get(fn, fn) if isinstance(fn, str) else fn
+    return _NAMED.get(fn, fn)
 
 
 if Primitive is not None:
