@@ -62,6 +62,22 @@ def fdiv(x, y):
     return x / jnp.where(x != x, jnp.asarray(1, x.dtype), y)
 
 
+def stack_columns(cols):
+    """jnp.stack(cols, axis=-1), with every column computed once (values unchanged, bit for bit).
+
+    XLA fuses a stack (a concatenate) with the expressions of its operands and evaluates each output element
+    from its own column's expression, so subexpressions the columns share are recomputed once per column (the
+    6 columns of `rules.cov_hit`'s Gram-Schmidt factor: ~0.5 ms of a ~2.4 ms hit op on 4096 samples). The
+    results of a conditional are buffers, so the columns pass through one. Both branches return the columns
+    (`no_fma` is the identity on values; the branches must differ, or XLA drops the conditional), so the
+    predicate, which XLA cannot fold, does not matter."""
+    cols = tuple(jnp.asarray(c) for c in cols)
+    first = cols[0].reshape(-1)[:1]
+    pred = jnp.all(first == first)
+    cols = lax.cond(pred, lambda c: c, lambda c: tuple(no_fma(x) for x in c), cols)
+    return jnp.stack(cols, axis=-1)
+
+
 def logit_f32(p: float) -> np.float32:
     """OHM `probabilityToValue` in float: log(p/(1-p)) with the ratio in float32 and a correctly rounded log
     (computed in float64 then cast, because float32 log of numpy/XLA can be 1 ulp off glibc's logf)."""

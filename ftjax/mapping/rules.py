@@ -29,7 +29,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ftjax.mapping.params import MapParams, fdiv, no_fma
+from ftjax.mapping.params import MapParams, fdiv, no_fma, stack_columns
 
 F32 = jnp.float32
 F64 = jnp.float64
@@ -279,7 +279,7 @@ def cov_hit(cov, occ, sample, mean_pos, count, params: MapParams):
             A[j + 6] = jnp.where(pos, A[j + 6] - no_fma(c * A[k + 6]), A[j + 6])
             for l in range(k + 1):
                 A[indj + l] = jnp.where(pos, A[indj + l] - no_fma(c * A[indk + l]), A[indj + l])
-    return jnp.stack(out, axis=-1), adjusted, reset
+    return stack_columns(out), adjusted, reset
 
 
 def cholesky_packed(P6):
