@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from ftjax.mapping.params import MapParams, fdiv, logit_f32, no_fma
+from ftjax.mapping.params import MapParams, fdiv, logit_f32, no_fma, stack_columns
 
 f32 = np.float32
 
@@ -82,3 +82,22 @@ def test_barriers_keep_ieee_results():
     nested = jax.jit(lambda x, y: fdiv(1.0, fdiv(x, y)))
     assert np.array_equal(np.asarray(nested(x, y)), 1.0 / (x / y))
     assert np.isnan(np.asarray(no_fma(np.array([np.nan])))).all()
+
+
+@pytest.mark.parametrize("first_nan", [False, True])
+def test_stack_columns_is_the_stack_bit_for_bit(first_nan):
+    # the columns share a chain of products (what the helper keeps XLA from recomputing per column); special
+    # values (NaN first, so the conditional's predicate is false, -0, inf) pass through unchanged
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(2, 1000)).astype(np.float32)
+    a[:4] = [np.nan if first_nan else 1.5, -0.0, np.inf, -np.inf]
+
+    def cols(a, b):
+        s = no_fma(a * b)
+        t = no_fma(s * s) + a
+        return [s, t, no_fma(t * b) - s, jax.numpy.sqrt(jax.numpy.abs(t))]
+
+    got = np.asarray(jax.jit(lambda a, b: stack_columns(cols(a, b)))(a, b))
+    want = np.asarray(jax.jit(lambda a, b: jax.numpy.stack(cols(a, b), axis=-1))(a, b))
+    assert got.shape == (1000, 4)
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
