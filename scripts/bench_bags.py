@@ -98,11 +98,11 @@ def bench_bag_to_rays(repeat: int) -> dict:
 def _map_pass(path: Path, params) -> dict:
     from ftjax.mapping import integrate, new_map
 
-    from ftjax.commands.map import DEFAULT_BLOCK_CAPACITY
+    from ftjax.commands.map import DRIVE_BLOCK_CAPACITY
 
     src = BagSource(path)
     t0 = time.perf_counter()
-    m = new_map(params, DEFAULT_BLOCK_CAPACITY)   # as `ftjax map` starts a drive's map
+    m = new_map(params, DRIVE_BLOCK_CAPACITY)   # as `ftjax map` starts a drive's map
     tmin, tmax, n = np.inf, -np.inf, 0
     t_rays = 0.0
     t_prev = time.perf_counter()

@@ -28,8 +28,9 @@ from ftjax.errors import InputError
 
 DEFAULT_CHUNK = 1 << 16
 # A drive's map starts with room for 4096 blocks of 8^3 voxels (2M voxels, ~130 MB): each capacity doubling
-# recompiles the update ops, and the first minutes of a drive would otherwise double it a dozen times.
-DEFAULT_BLOCK_CAPACITY = 4096
+# recompiles the update ops, and the first minutes of a drive would otherwise double it a dozen times
+# (`new_map`'s own default, state.DEFAULT_BLOCK_CAPACITY = 64, suits small maps and tests).
+DRIVE_BLOCK_CAPACITY = 4096
 
 
 def _is_bag(path: str) -> bool:
@@ -178,9 +179,9 @@ def register(subparsers) -> None:
                         "rejected and counted (default 0)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, metavar="N",
                    help="rays read and integrated at a time (bounds memory; default 65536)")
-    p.add_argument("--block-capacity", type=int, default=DEFAULT_BLOCK_CAPACITY, metavar="N",
+    p.add_argument("--block-capacity", type=int, default=DRIVE_BLOCK_CAPACITY, metavar="N",
                    help="initial map capacity in storage blocks (it doubles when exceeded, recompiling the "
-                        f"update; default {DEFAULT_BLOCK_CAPACITY})")
+                        f"update; default {DRIVE_BLOCK_CAPACITY})")
     p.add_argument("-v", "--verbose", action="store_true", help="describe the input before mapping")
     add_map_options(p)
     p.set_defaults(func=_run)
