@@ -67,7 +67,8 @@ def stack_columns(cols):
 
     XLA fuses a stack (a concatenate) with the expressions of its operands and evaluates each output element
     from its own column's expression, so subexpressions the columns share are recomputed once per column (the
-    6 columns of `rules.cov_hit`'s Gram-Schmidt factor: ~0.5 ms of a ~2.4 ms hit op on 4096 samples). The
+    6 columns of `rules.cov_hit`'s Gram-Schmidt factor: the hit op on 4096 samples took 2.35 ms with the fused
+    stack, 2.08 ms with this, one core). The
     results of a conditional are buffers, so the columns pass through one. Both branches return the columns
     (`no_fma` is the identity on values; the branches must differ, or XLA drops the conditional), so the
     predicate, which XLA cannot fold, does not matter."""
