@@ -5,8 +5,9 @@ Forest-like rays: a sensor moving along a path at 0.7 m height, rays to the grou
 For each configuration (occupancy-only = ndt False, full NDT-TM) and ordering, the map is integrated once to
 compile (warm-up on the same rays) and then timed on a fresh map (pre-sized: --block-capacity, allocated before
 the clock starts): --repeat times for `batched` (rays_per_s from the fastest run, rays_per_s_median beside it:
-this machine's speed drifts by up to ±20 % within minutes), once for `exact`. JAX gets two CPU devices
-(`ftjax.runtime.configure_cpu`, as the CLI) unless --cpu-devices says otherwise.
+this machine's speed drifts by up to ±25 % within minutes), once for `exact`. `memory_probe_ns` (before and
+after the runs) is the machine's random-access speed then, the resource the mapper is bound by. JAX gets two
+CPU devices (`ftjax.runtime.configure_cpu`, as the CLI) unless --cpu-devices says otherwise.
 
     python scripts/bench_mapping.py --rays 300000 --orderings batched,exact --exact-rays 20000
 """
@@ -67,6 +68,21 @@ def forest_rays(n: int, seed: int = 0, free_length: float = 10.5, rays_per_pose:
     return RayBatch(origin, end, intensity, ret)
 
 
+def memory_probe_ns(n_words: int = 1 << 26, n_access: int = 1 << 22, seed: int = 0) -> float:
+    """The machine's random-access speed now: ns per read-modify-write of a random uint32 in a 256 MB array
+    (numpy gather + scatter; fastest of three). The mapper's updates are this kind of access, so the probe,
+    taken before and after the timed runs, tells a slow phase of a shared machine from a slower mapper."""
+    rng = np.random.default_rng(seed)
+    a = np.zeros(n_words, np.uint32)
+    idx = rng.integers(0, n_words, n_access)
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        a[idx] = a[idx] + np.uint32(1)
+        best = min(best, time.perf_counter() - t0)
+    return best / n_access * 1e9
+
+
 def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -83,9 +99,9 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
 
     rays_all = forest_rays(n_rays, seed)
     lengths = np.linalg.norm(rays_all.samples - rays_all.origins, axis=1)
-    out = {"block_capacity": block_capacity, "rays": n_rays, "mean_length_m": float(lengths.mean()), "resolution": 0.1, "device": str(jax.devices()[0]),
-           "walk_device": str(helper_device(jax.devices()[0])),
-           "load_average": os.getloadavg(), "results": []}
+    out = {"block_capacity": block_capacity, "rays": n_rays, "mean_length_m": float(lengths.mean()), "resolution": 0.1,
+           "device": str(jax.devices()[0]), "walk_device": str(helper_device(jax.devices()[0])),
+           "load_average": os.getloadavg(), "memory_probe_ns": {"before": memory_probe_ns()}, "results": []}
     for ndt in (False, True):
         params = MapParams(ndt=ndt, ndt_tm=ndt)
         for ordering in orderings:
@@ -125,6 +141,7 @@ def run(n_rays: int, orderings, exact_rays: int, batch_size: int | None, seed: i
                 pass
             out["results"].append(rec)
             del m
+    out["memory_probe_ns"]["after"] = memory_probe_ns()
     return out
 
 
