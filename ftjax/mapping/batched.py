@@ -104,13 +104,26 @@ def compact_sparse(mask, size: int):
     popcount search finds the bit inside the word. The cost is ~S/32 word ops plus ~size, with no prefix sum
     or scatter over all S entries (which cost ~10 ns per entry on CPU), and ~2x faster than a binary search
     over the running popcounts for every output."""
-    s = mask.shape[0]
-    nw = s // 32
+    words = pack_mask(mask)
+    return compact_words(words, size), words[3]
+
+
+def pack_mask(mask):
+    """`compact_sparse`'s first half: mask [S] bool -> (word [S/32] uint32, cnt, excl [S/32] int32 (popcounts and
+    their exclusive running sum), total [] int32)."""
+    nw = mask.shape[0] // 32
     bits = mask.reshape(nw, 32).astype(U32) << jnp.arange(32, dtype=U32)
     word = jnp.sum(bits, axis=1, dtype=U32)                  # distinct bits: the sum is the OR
     cnt = lax.population_count(word).astype(jnp.int32)
     incl = jnp.cumsum(cnt)
-    excl = incl - cnt
+    return word, cnt, incl - cnt, incl[-1]
+
+
+def compact_words(words, size: int):
+    """`compact_sparse`'s second half: the indices [size] from `pack_mask`'s words."""
+    word, cnt, excl, total = words
+    nw = word.shape[0]
+    s = nw * 32
     k = jnp.arange(size, dtype=jnp.int32)
     # each non-empty word's first output slot (distinct); the empty words get distinct slots >= size (dropped),
     # so that the scatter's unique-indices promise holds for every index
@@ -127,8 +140,7 @@ def compact_sparse(mask, size: int):
         rank = jnp.where(up, rank - low, rank)
         x = jnp.where(up, x >> width, x)
         pos = pos + jnp.where(up, width, 0)
-    total = incl[-1]
-    return jnp.where(k < total, w * 32 + pos, s), total
+    return jnp.where(k < total, w * 32 + pos, s)
 
 
 def take_columns(x, idx):
@@ -142,6 +154,8 @@ def take_columns(x, idx):
 # ----------------------------------------------------------------------------------------------------------------
 NO_VISIT = -1        # walk_op row code: an empty slot
 MISSING_ROW = -2     # walk_op row code: a visit whose block is not in the chunk's lookup
+NDT_FEW = 4          # miss_op: the NDT rule runs on 1/NDT_FEW of its capacity when the slots needing it fit there
+MIN_NDT_FEW = 256    # (and only when that is at least this many slots)
 
 
 @partial(jax.jit, static_argnames=("params",))
@@ -236,17 +250,38 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray
         else:
             need = (r < C) & (occ[ri] != jnp.inf)
         # the few visits that need the NDT likelihood (forest rays: ~1 % of the slots)
-        idx, n_need = compact_sparse(need, ndt_slots)
+        words = pack_mask(need)
+        n_need = words[3]
         bits = bits | jnp.where(n_need > ndt_slots, int(MapError.NDT_OVERFLOW), 0)
-        ic = jnp.minimum(idx, r.shape[0] - 1)
-        gk = jnp.minimum(r[ic], C - 1).astype(jnp.int32)
-        nrow = jnp.where(idx < r.shape[0], gk, C)
-        ray_k = jnp.maximum(ray[ic // W], 0)
-        keys = rows_to_keys(gk, block_coords, bd, jnp)
-        mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
-        prior = (occ[gk], miss[gk])
-        d_k, m_k = rules.miss_increment(prior[0], cov[gk], mean_pos, count[gk],
-                                        take_columns(start, ray_k).T, take_columns(end, ray_k).T, params)
+        S = r.shape[0]
+
+        def terms(idx):
+            # for compacted slots idx [k] (S: none): their layer rows (C: none), prior occupancy and miss count,
+            # and NDT increments
+            ic = jnp.minimum(idx, S - 1)
+            gk = jnp.minimum(r[ic], C - 1).astype(jnp.int32)
+            ray_k = jnp.maximum(ray[ic // W], 0)
+            keys = rows_to_keys(gk, block_coords, bd, jnp)
+            mean_pos = rules.mean_decode(mean_coord[gk], params.resolution) + voxel_centre(keys, params)
+            p_occ, p_miss = occ[gk], miss[gk]
+            d_k, m_k = rules.miss_increment(p_occ, cov[gk], mean_pos, count[gk],
+                                            take_columns(start, ray_k).T, take_columns(end, ray_k).T, params)
+            return jnp.where(idx < S, gk, C), p_occ, p_miss, d_k, m_k.astype(U32)
+
+        few = ndt_slots // NDT_FEW
+        if few >= MIN_NDT_FEW:
+            # the compaction, gathers and rule cost per slot of capacity: when the op's slots needing the rule fit
+            # in a quarter of it (the common case), only that quarter is computed; the rest is padding the scatters
+            # drop (captured forest op, one core: 6.3 -> 5.4 ms)
+            def in_few(words):
+                return tuple(jnp.concatenate([x, jnp.full(ndt_slots - few, fill, x.dtype)])
+                             for x, fill in zip(terms(compact_words(words, few)), (C, 0, 0, 0, 0)))
+
+            nrow, p_occ, p_miss, d_k, m_k = lax.cond(n_need <= few, in_few,
+                                                     lambda w: terms(compact_words(w, ndt_slots)), words)
+        else:
+            nrow, p_occ, p_miss, d_k, m_k = terms(compact_words(words, ndt_slots))
+        prior = (p_occ, p_miss)
     else:
         prior = ()
     err_out = (err | bits).astype(jnp.int32)
@@ -270,7 +305,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray
         miss = out[1] if params.ndt_tm else miss
         trav = out[-1] if params.traversal else trav
         if ndt:
-            layers, prior, inc = ((occ, miss), prior, (d_k, m_k.astype(U32))) if params.ndt_tm else \
+            layers, prior, inc = ((occ, miss), prior, (d_k, m_k)) if params.ndt_tm else \
                 ((occ,), prior[:1], (d_k,))
             layers = scatter_combine(layers, nrow, prior, [SET] * len(layers))
             layers = scatter_combine(layers, nrow, inc, [ADD] * len(layers))

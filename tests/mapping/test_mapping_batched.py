@@ -228,6 +228,28 @@ def test_ndt_visit_overflow_is_redone(monkeypatch):
     _same_maps(ref, got)
 
 
+def test_ndt_rule_on_a_quarter_of_its_capacity_gives_the_same_map(monkeypatch):
+    # miss_op evaluates the NDT rule on capacity / NDT_FEW slots when the op's slots needing it fit there, else on
+    # the whole capacity: either branch (and no branch at all) must give the identical map
+    from ftjax.mapping import batched as B
+
+    def run():
+        B.miss_op.clear_cache()         # the constants are read when miss_op is traced
+        return integrate(new_map(P_NDT), scene_rays(800, seed=6), "batched", batch_size=400)
+
+    ref = run()                                        # default: a quarter when it suffices
+    monkeypatch.setattr(B, "MIN_NDT_FEW", 1 << 30)      # never: the whole capacity, no conditional
+    whole = run()
+    monkeypatch.setattr(B, "MIN_NDT_FEW", 1)
+    monkeypatch.setattr(B, "NDT_FEW", 256)              # room for capacity / 256 (8 here): most ops take the whole
+    few = run()
+    monkeypatch.undo()
+    B.miss_op.clear_cache()
+    assert ref.stats.redos == whole.stats.redos == few.stats.redos == 0
+    _same_maps(ref, whole)
+    _same_maps(ref, few)
+
+
 @pytest.mark.parametrize("ordering", ["batched", "exact"])
 def test_unpredicted_block_is_allocated_and_redone(monkeypatch, ordering):
     # a ray through a block corner; and the block prediction sabotaged so that the update must detect the
