@@ -228,7 +228,8 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, visits, walk_bits, ray
     start, end: [3, P] float64, the chunk's rays (as given to walk_op).
     block_coords: [B_cap, 3] int32 block coordinate of each storage slot.
     ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
-      samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K.
+      samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K. When K / NDT_FEW suffice,
+      only that many are evaluated.
     Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
     later gives the same value); `clamp_occupancy` / the hit op clamp before anything reads a value.
     Returns (occ, miss, trav, err).
