@@ -612,12 +612,11 @@ def mark_block_rows(touched, start, end, key_start, key_end, ray, axis, kbeg, ke
                     width: int, region_dim: int, shift: int):
     """The cells of every block the rays pass, by the segment-row walk (`rowwalk.walk_rows`) at block
     resolution: about half the work of the order-free placement it replaced (`mark_blocks`, one row per ray, is
-    its fallback). start, end [3, P] float64 and
-    key_start, key_end [3, P] int32 voxel keys of a chunk's rays (`api._Chunk.on`); ray [N] int32, the chunk ray
-    of each row (-1: padding); axis, kbeg, kend [N] int32: `rowwalk.plan_rows_np` of the rays' block keys;
-    resolution: the block edge (m); shift: log2 of the block dim (block key = voxel key >> shift). Returns
-    (touched, redo [] bool: a row over its width or a seeded row outside the merge envelope; the host then walks
-    the chunk one row per ray)."""
+    its fallback). start, end [3, P] float64 and key_start, key_end [3, P] int32 voxel keys of a chunk's rays
+    (`api._Chunk.on`); ray [N] int32, the chunk ray of each row (-1: padding); axis, kbeg, kend [N] int32:
+    `rowwalk.plan_rows_np` of the rays' block keys; resolution: the block edge (m); shift: log2 of the block dim
+    (block key = voxel key >> shift). Returns (touched, redo [] bool: a row over its width or a seeded row outside
+    the merge envelope; the host then walks the chunk one row per ray)."""
     G = touched.shape[0]
     r = jnp.maximum(ray, 0)
     start, end = take_columns(start, r), take_columns(end, r)
