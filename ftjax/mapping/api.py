@@ -159,6 +159,7 @@ class _Chunk:
         fo, fs = np.isfinite(rays.origins), np.isfinite(rays.samples)
         finite = fo[:, 0] & fo[:, 1] & fo[:, 2] & fs[:, 0] & fs[:, 1] & fs[:, 2]
         self.start, self.end, self.ks, self.ke = start, end, ks, ke
+        self.direction = end - start    # [n, 3] m, the rays as walked (the row plans' bound on visits per row)
         self.valid = valid
         self.clipped = clipped & self.valid
         self.has_hit = self.valid & ~self.clipped
@@ -185,10 +186,11 @@ class _Chunk:
         self.sec_range = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
         self.pad_to = max(pad_to, n)
         self.split = None       # [3, n] rowwalk.split_rays_np per ray (the driver's, computed once)
+        self.plan = None        # `_row_plan`: the segment rows of every ray (after truncation)
         self._host = None
         self._on: dict = {}
 
-    _PER_RAY = ("start", "end", "ks", "ke", "valid", "clipped", "has_hit", "intensity", "finite", "steps", "sec_key",
+    _PER_RAY = ("start", "end", "direction", "ks", "ke", "valid", "clipped", "has_hit", "intensity", "finite", "steps", "sec_key",
                 "has_sec", "sec_range")
 
     def truncate(self, n: int) -> None:
@@ -197,6 +199,7 @@ class _Chunk:
         assert not self._on and 0 < n <= self.n
         for name in self._PER_RAY:
             setattr(self, name, getattr(self, name)[:n])
+        assert self.plan is None
         if self.split is not None:
             self.split = self.split[:, :n]
         self.n = n
@@ -282,7 +285,9 @@ class _Driver:
         keys = np.concatenate([ch.ks[ch.valid], ch.ke[ch.valid], ch.sec_key[ch.has_sec]]) >> shift
         if not len(keys):
             return None, np.zeros(0, np.int64)
-        dense = DenseGrid.box(keys.min(axis=0), keys.max(axis=0))
+        # per column: numpy's axis-0 reduction of an [N, 3] array costs ~20x more
+        lo, hi = ([f(keys[:, a]) for a in range(3)] for f in (np.min, np.max))
+        dense = DenseGrid.box(np.array(lo), np.array(hi))
         return dense, self.predict_blocks(ch, dense)
 
     def use_chunk(self, dense, packed: np.ndarray) -> "_Lookup":
@@ -300,7 +305,7 @@ class _Driver:
         extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
         res_b = p.resolution * int(p.block_dim)
         if dense is not None:
-            t = self._mark_segmented(ch, dense, idx, bks, bke, res_b, shift)
+            t = self._mark_segmented(ch, dense, res_b, shift)
             if t is None:   # a row over its width or a seed outside the envelope (not seen yet): one row per ray
                 t = self._walk_blocks(ch, dense, idx, bks, bke, res_b, None)
             t[dense.cells(extra)] = True
@@ -308,10 +313,11 @@ class _Driver:
         walked = self._walk_blocks(ch, None, idx, bks, bke, res_b, [])
         return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
 
-    def _mark_segmented(self, ch, dense, idx, bks, bke, res_b, shift):
-        """Dense-box block marks from segment rows (`rowwalk.plan_rows_np` of the block keys bks, bke, at most
-        BLOCK_SEG_SLOTS blocks each) over the chunk rays idx; None if a call asks for a redo."""
-        ray, axis, kbeg, kend = plan_rows_np(bks, bke, BLOCK_SEG_SLOTS, direction=ch.end[idx] - ch.start[idx])
+    def _mark_segmented(self, ch, dense, res_b, shift):
+        """Dense-box block marks from segment rows (`rowwalk.plan_rows_np` of the block keys, at most
+        BLOCK_SEG_SLOTS blocks each) of the chunk's valid rays; None if a call asks for a redo."""
+        ray, axis, kbeg, kend = plan_rows_np(ch.ks >> shift, ch.ke >> shift, BLOCK_SEG_SLOTS, direction=ch.direction,
+                                             valid=ch.valid)
         touched = self.to_walker(np.zeros(dense.grid.shape[0], bool))
         w = ch.on(self.helper or self.main)
         redos = []
@@ -321,7 +327,7 @@ class _Driver:
             pad = _padder(n)
             _count_compile(self.acc, "mark_block_rows", n, BLOCK_SEG_SLOTS, touched.shape[0], ch.pad_to)
             touched, redo = B.mark_block_rows(
-                touched, w["start"], w["end"], w["ks"], w["ke"], pad(idx[ray[s0:s1]].astype(np.int32), -1),
+                touched, w["start"], w["end"], w["ks"], w["ke"], pad(ray[s0:s1].astype(np.int32), -1),
                 pad(axis[s0:s1]), pad(kbeg[s0:s1]), pad(kend[s0:s1], LAST_ROW), dense.bmin, dense.gdims, res_b,
                 BLOCK_SEG_SLOTS, self.p.region_dim, shift)
             redos.append(redo)
@@ -411,26 +417,25 @@ class _Driver:
         if self.ordering == "exact":
             ms = next_pow2(int(ch.steps[rows].max(initial=1)), MIN_STEPS)
             return [("exact", rows, ms)]
-        vrows = rows[ch.valid[rows]]
-        ops = self.plan_segments(ch, vrows) if len(vrows) else []
+        ops = self.plan_segments(ch, b0, b1)
         ops.append(("hit", rows, 0))
         return ops
 
-    def plan_segments(self, ch: _Chunk, vrows: np.ndarray) -> list:
-        """Miss ops of segment rows (`rowwalk.plan_rows_np`: each ray cut into rows of at most SEG_SLOTS visits,
-        one static width for every ray length), split at ray boundaries into ops of at most SEG_MAX_ROWS rows.
+    def plan_segments(self, ch: _Chunk, b0: int, b1: int) -> list:
+        """Miss ops of the segment rows of chunk rays [b0, b1) (`_row_plan`), split at ray boundaries into ops of
+        at most SEG_MAX_ROWS rows (a ray with more rows is an op of its own).
         op = ("seg", row -> chunk ray, SEG_SLOTS, (axis, kbeg, kend) per row)."""
-        ray, axis, kbeg, kend = plan_rows_np(None, None, SEG_SLOTS, split=tuple(_row_split(ch)[:, vrows]))
-        nrows = np.bincount(ray, minlength=len(vrows))
+        ray, axis, kbeg, kend, first = _row_plan(ch)
         ops = []
-        start = 0
-        r0 = 0
-        while start < len(vrows):
-            cum = np.cumsum(nrows[start:])
-            stop = start + max(1, int(np.searchsorted(cum, SEG_MAX_ROWS, side="right")))
-            r1 = r0 + int(cum[stop - start - 1])
-            ops.append(("seg", vrows[ray[r0:r1]], SEG_SLOTS, (axis[r0:r1], kbeg[r0:r1], kend[r0:r1])))
-            start, r0 = stop, r1
+        s = b0
+        while first[s] < first[b1]:
+            # the most rays from s whose rows fit; at least the next ray with rows
+            e = min(int(np.searchsorted(first, first[s] + SEG_MAX_ROWS, side="right")) - 1, b1)
+            if first[e] == first[s]:
+                e = int(np.searchsorted(first, first[s], side="right"))
+            r0, r1 = first[s], first[e]
+            ops.append(("seg", ray[r0:r1], SEG_SLOTS, (axis[r0:r1], kbeg[r0:r1], kend[r0:r1])))
+            s = e
         return ops
 
     def plan_grouped(self, ch: _Chunk, vrows: np.ndarray) -> list:
@@ -564,13 +569,22 @@ class _Driver:
 
 
 def _row_split(ch: _Chunk) -> np.ndarray:
-    """[3, n] `rowwalk.split_rays_np` of the chunk's rays for SEG_SLOTS rows (computed once; 0 for invalid
-    rays): batch_bounds and every batch's plan_segments read it."""
+    """[3, n] `rowwalk.split_rays_np` of the chunk's rays for SEG_SLOTS rows (computed once; no rows for invalid
+    rays): batch_bounds reads the row counts, `_row_plan` the rest."""
     if ch.split is None:
-        ch.split = np.zeros((3, ch.n), np.int64)
-        v = ch.valid
-        ch.split[:, v] = split_rays_np(ch.ks[v], ch.ke[v], SEG_SLOTS, ch.end[v] - ch.start[v])
+        ch.split = np.stack(split_rays_np(ch.ks, ch.ke, SEG_SLOTS, ch.direction, valid=ch.valid))
     return ch.split
+
+
+def _row_plan(ch: _Chunk) -> tuple:
+    """The segment rows of all the chunk's rays (`rowwalk.plan_rows_np` of `_row_split`, computed once after the
+    driver truncated the chunk): (ray [R] chunk ray of each row, axis, kbeg, kend [R] int32, first [n + 1] int64:
+    the first row of each ray, rays in order, so rays [b0, b1) own rows [first[b0], first[b1]))."""
+    if ch.plan is None:
+        split = _row_split(ch)
+        first = np.concatenate([[0], np.cumsum(split[2])])
+        ch.plan = plan_rows_np(None, None, SEG_SLOTS, split=tuple(split)) + (first,)
+    return ch.plan
 
 
 def _seg_rows(n: int) -> int:

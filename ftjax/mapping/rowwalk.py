@@ -40,25 +40,32 @@ _LAST = _DONE + 1                        # 2 bits: the axis that entered the cur
 LAST_ROW = 1 << 30                       # kend of a ray's last row: it ends where the ray does
 
 
-def split_rays_np(key_start, key_end, width: int, direction=None):
+def split_rays_np(key_start, key_end, width: int, direction=None, valid=None):
     """Per ray [N]: (dominant axis A, A crossings per row K, number of rows), int64; see `plan_rows_np`.
-    direction: optional [N, 3] float end - start (m) of the rays as walked, for the tighter bound on K."""
-    D = np.abs(np.asarray(key_end, np.int64) - np.asarray(key_start, np.int64)).reshape(-1, 3)
-    # per-column arithmetic: numpy's reductions over a minor axis of 3 cost ~10x more
-    d0, d1, d2 = D[:, 0], D[:, 1], D[:, 2]
+    direction: optional [N, 3] float end - start (m) of the rays as walked, for the tighter bound on K.
+    valid: optional [N] bool; a ray that is not valid gets no rows (A = 0, K = 1, whatever its keys)."""
+    ks, ke = np.asarray(key_start), np.asarray(key_end)
+    # per-column arithmetic: numpy's reductions over a minor axis of 3 (and its fancy indexing of [N, 3] rows)
+    # cost ~10x more
+    d0, d1, d2 = (np.abs(ke[:, a].astype(np.int64) - ks[:, a]) for a in range(3))
+    if valid is not None:
+        d0, d1, d2 = (np.where(valid, d, 0) for d in (d0, d1, d2))
     DA = np.maximum(np.maximum(d0, d1), d2)
-    assert not len(D) or DA.max() <= MAX_AXIS_STEPS, "rays beyond MAX_AXIS_STEPS are rejected by the driver"
+    assert not len(DA) or DA.max() <= MAX_AXIS_STEPS, "rays beyond MAX_AXIS_STEPS are rejected by the driver"
     A = np.where((d0 >= d1) & (d0 >= d2), 0, np.where(d1 >= d2, 1, 2))      # np.argmax's tie order
     E = d0 + d1 + d2
     r = (E - DA + 2) / np.maximum(DA - 1, 1)
     if direction is not None:
-        d = np.abs(np.asarray(direction, np.float64)).reshape(-1, 3)
-        dA = np.where(A == 0, d[:, 0], np.where(A == 1, d[:, 1], d[:, 2]))
-        rho = (d[:, 0] + d[:, 1] + d[:, 2] - dA) / np.maximum(dA, 1e-300)
+        d = np.asarray(direction, np.float64)
+        e0, e1, e2 = np.abs(d[:, 0]), np.abs(d[:, 1]), np.abs(d[:, 2])
+        dA = np.where(A == 0, e0, np.where(A == 1, e1, e2))
+        rho = (e0 + e1 + e2 - dA) / np.maximum(dA, 1e-300)
         # rho = dt_A / dt_b + dt_A / dt_c exactly; the margin covers the rounding of the walk's crossing ranges
         r = np.minimum(r, np.where(dA > 0, rho * (1.0 + 1e-6) + 1e-6, np.inf))
     K = np.maximum(1, np.floor((width - 2) / (1.0 + r))).astype(np.int64)
     nrows = np.where(E + 1 <= width, 1, DA // K + 1)
+    if valid is not None:
+        nrows = np.where(valid, nrows, 0)
     return A, K, nrows
 
 
@@ -67,13 +74,13 @@ def rows_per_ray_np(key_start, key_end, width: int, direction=None) -> np.ndarra
     return split_rays_np(key_start, key_end, width, direction)[2]
 
 
-def plan_rows_np(key_start, key_end, width: int, split=None, direction=None):
+def plan_rows_np(key_start, key_end, width: int, split=None, direction=None, valid=None):
     """Cut rays into rows of at most `width` visits (host numpy).
 
     key_start, key_end: [N, 3] int voxel keys (or split: their `split_rays_np`, computed once); direction:
-    optional [N, 3] end - start (m). Returns (ray [R] int64: the ray of each row, rows in ray order; axis [R]
-    int32: the ray's dominant axis A; kbeg, kend [R] int32: the row holds the visits whose A step count c_A is in
-    [kbeg, kend)).
+    optional [N, 3] end - start (m); valid: optional [N] bool (rays without rows). Returns (ray [R] int64: the
+    ray of each row, rows in ray order; axis [R] int32: the ray's dominant axis A; kbeg, kend [R] int32: the row
+    holds the visits whose A step count c_A is in [kbeg, kend)).
     K (A crossings per row) bounds a row's visits: a row spans at most K dt_A of range, in which the axis b
     crosses at most K dt_A / dt_b + 1 faces, so a row has at most K (1 + r) + 2 visits with r = dt_A / dt_b +
     dt_A / dt_c = (|d_b| + |d_c|) / |d_A| for the ray's direction d, and K = floor((width - 2) / (1 + r)) keeps
@@ -81,7 +88,7 @@ def plan_rows_np(key_start, key_end, width: int, split=None, direction=None):
     dt_A / dt_b = |d_b| / |d_A| < (D_b + 1) / (D_A - 1) (a few % more rows). A ray with at most `width` slots is
     one row.
     """
-    A, K, nrows = split_rays_np(key_start, key_end, width, direction) if split is None else split
+    A, K, nrows = split_rays_np(key_start, key_end, width, direction, valid) if split is None else split
     ray = np.repeat(np.arange(len(A)), nrows)
     i = np.arange(len(ray)) - np.repeat(np.cumsum(nrows) - nrows, nrows)
     kr = K[ray]

@@ -11,7 +11,7 @@ import pytest
 from ftjax.mapping import LAYER_SPEC, MapParams, RayBatch, integrate, new_map, voxel_table
 from ftjax.mapping import api
 from ftjax.mapping.keys import point_to_key_np
-from ftjax.mapping.rowwalk import rows_per_ray_np
+from ftjax.mapping.rowwalk import LAST_ROW, rows_per_ray_np
 
 P_NDT = MapParams()
 P_OCC = MapParams(ndt=False, ndt_tm=False)
@@ -283,29 +283,33 @@ def test_far_apart_rays_unbounded_and_memory_follows_volume():
 def test_segment_plan_covers_every_ray_once_and_splits_at_ray_boundaries(monkeypatch):
     monkeypatch.setattr(api, "SEG_MAX_ROWS", 64)          # small ops, so that batches split
     rng = np.random.default_rng(12)
+    vrows = np.union1d(rng.choice(500, 400, replace=False), [7])
 
     class Ch:                                              # the only chunk fields plan_segments reads
         ks = rng.integers(-100, 100, (500, 3)).astype(np.int32)
         ke = (ks + rng.integers(-150, 150, (500, 3))).astype(np.int32)
         ke[7] = ks[7] + 64 * api.SEG_SLOTS * 2             # one ray longer than an op: an op of its own
-        n, valid, split = 500, np.ones(500, bool), None
+        n, split, plan = 500, None, None
+        valid = np.isin(np.arange(500), vrows)
         start, end = (ks + 0.5) * P_NDT.resolution, (ke + 0.5) * P_NDT.resolution   # voxel centres
+        direction = end - start
 
-    vrows = np.union1d(rng.choice(500, 400, replace=False), [7])
-    ops = api._Driver.plan_segments(None, Ch, vrows)
-    assert any(len(op[1]) > 64 for op in ops) and len(ops) > 10
-    seen = []
-    for kind, row_ray, width, (axis, kbeg, kend) in ops:
-        assert kind == "seg" and width == api.SEG_SLOTS
-        assert len(row_ray) <= 64 or len(np.unique(row_ray)) == 1
-        assert len(axis) == len(kbeg) == len(kend) == len(row_ray)
-        for r in np.unique(row_ray):
-            assert r not in seen, "a ray split across two ops"
-            seen.append(r)
-            rows = np.nonzero(row_ray == r)[0]
-            assert np.array_equal(rows, np.arange(rows[0], rows[-1] + 1))  # a ray's rows are consecutive
-            assert kbeg[rows[0]] == 0 and np.array_equal(kbeg[rows[1:]], kend[rows[:-1]])
-    assert seen == list(vrows)                             # every ray once, in batch order
+    for b0, b1 in ((0, 500), (5, 260), (260, 500)):       # a whole chunk, and two batches of it
+        ops = api._Driver.plan_segments(None, Ch, b0, b1)
+        assert any(len(op[1]) > 64 for op in ops) == (b0 <= 7 < b1) and len(ops) > 5
+        seen = []
+        for kind, row_ray, width, (axis, kbeg, kend) in ops:
+            assert kind == "seg" and width == api.SEG_SLOTS
+            assert len(row_ray) <= 64 or len(np.unique(row_ray)) == 1
+            assert len(axis) == len(kbeg) == len(kend) == len(row_ray)
+            for r in np.unique(row_ray):
+                assert r not in seen, "a ray split across two ops"
+                seen.append(r)
+                rows = np.nonzero(row_ray == r)[0]
+                assert np.array_equal(rows, np.arange(rows[0], rows[-1] + 1))  # a ray's rows are consecutive
+                assert kbeg[rows[0]] == 0 and np.array_equal(kbeg[rows[1:]], kend[rows[:-1]])
+                assert kend[rows[-1]] == LAST_ROW
+        assert seen == [r for r in vrows if b0 <= r < b1]  # every valid ray of the batch once, in order
 
 
 def test_batch_bounds_cover_the_chunk_within_both_limits():
@@ -319,6 +323,7 @@ def test_batch_bounds_cover_the_chunk_within_both_limits():
         valid[5] = True
         split = None
         start, end = (ks + 0.5) * P_NDT.resolution, (ke + 0.5) * P_NDT.resolution
+        direction = end - start
 
     class Drv:
         ordering, bs = "batched", 700
