@@ -141,18 +141,26 @@ def _exact_op(layers, err, last_exit, start, end, key_start, key_end, ray_valid,
     return layers, err_out, jnp.where(ok, le, last_exit)
 
 
+def _filter_async(rays: RayBatch, params, device):
+    """Queue `_filter` of the rays on `device` (power-of-two padded; nothing waits): its device arrays, for
+    `_Chunk`. The driver queues a chunk's filter ahead of the previous chunk's walks."""
+    n = len(rays)
+    npad = next_pow2(n, 1024)
+    o = np.zeros((npad, 3))
+    s = np.zeros((npad, 3))
+    o[:n], s[:n] = rays.origins, rays.samples
+    return _filter(*jax.device_put((o, s), device), params)
+
+
 class _Chunk:
     """Host arrays of one chunk of rays after filtering and keying (rows = the chunk's rays, in order; `first`:
     the index of its first ray in the integrate call, for error messages), and their copies on the devices that
-    run the batched ops (`on`), padded to `pad_to` rays so that every chunk of a call has one shape."""
+    run the batched ops (`on`), padded to `pad_to` rays so that every chunk of a call has one shape.
+    filtered: the rays' `_filter_async` if it was queued already."""
 
-    def __init__(self, rays: RayBatch, params, first: int = 0, device=None, pad_to: int = 0):
+    def __init__(self, rays: RayBatch, params, first: int = 0, device=None, pad_to: int = 0, filtered=None):
         n = len(rays)
-        npad = next_pow2(n, 1024)
-        o = np.zeros((npad, 3))
-        s = np.zeros((npad, 3))
-        o[:n], s[:n] = rays.origins, rays.samples
-        out = jax.device_get(_filter(*jax.device_put((o, s), device), params))
+        out = jax.device_get(_filter_async(rays, params, device) if filtered is None else filtered)
         start, end, valid, clipped, ks, ke, sec_key, vsec = (a[:n] for a in out)
         self.n = n
         self.first = first
@@ -274,8 +282,8 @@ class _Driver:
 
     # ---- allocation -------------------------------------------------------------------------------------
     def predict_chunk(self, ch: _Chunk):
-        """The blocks every ray of the chunk can touch, and the chunk's lookup box: (DenseGrid or None, unique
-        packed block keys). Reads no map state, so it can run while the previous chunk is being applied.
+        """The chunk's lookup box and its queued block marks: (DenseGrid or None, marks or None; for
+        `predict_blocks`). Reads no map state, so it can run while earlier chunks are being applied.
 
         The blocks come from walking each ray at block resolution (`batched.mark_block_rows`), plus the sample and
         secondary-sample blocks. When the box of the chunk's block keys is small enough (`DenseGrid`), the walk
@@ -284,11 +292,11 @@ class _Driver:
         shift = int(self.p.block_dim).bit_length() - 1
         keys = np.concatenate([ch.ks[ch.valid], ch.ke[ch.valid], ch.sec_key[ch.has_sec]]) >> shift
         if not len(keys):
-            return None, np.zeros(0, np.int64)
+            return None, None
         # per column: numpy's axis-0 reduction of an [N, 3] array costs ~20x more
         lo, hi = ([f(keys[:, a]) for a in range(3)] for f in (np.min, np.max))
         dense = DenseGrid.box(np.array(lo), np.array(hi))
-        return dense, self.predict_blocks(ch, dense)
+        return dense, (None if dense is None else self._mark_segmented(ch, dense))
 
     def use_chunk(self, dense, packed: np.ndarray) -> "_Lookup":
         """Allocate the chunk's blocks (`predict_chunk`) and build its block -> slot lookup (made current)."""
@@ -296,26 +304,32 @@ class _Driver:
         self.ensure_blocks(packed)
         return self.lk
 
-    def predict_blocks(self, ch: _Chunk, dense) -> np.ndarray:
-        """Unique packed keys of the blocks the chunk's walks, samples and secondary samples touch."""
+    def predict_blocks(self, ch: _Chunk, dense, marks) -> np.ndarray:
+        """Unique packed keys of the blocks the chunk's walks, samples and secondary samples touch (dense, marks:
+        `predict_chunk`'s; waits for the marks)."""
         p = self.p
         shift = int(p.block_dim).bit_length() - 1
         idx = np.nonzero(ch.valid)[0]
         bks, bke = ch.ks[idx] >> shift, ch.ke[idx] >> shift
         extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
         res_b = p.resolution * int(p.block_dim)
+        if not len(extra):      # no valid ray, no secondary sample
+            return np.zeros(0, np.int64)
         if dense is not None:
-            t = self._mark_segmented(ch, dense, res_b, shift)
-            if t is None:   # a row over its width or a seed outside the envelope (not seen yet): one row per ray
-                t = self._walk_blocks(ch, dense, idx, bks, bke, res_b, None)
+            touched, redos = marks
+            # a row over its width or a seed outside the envelope (not seen yet): one row per ray
+            t = self._walk_blocks(ch, dense, idx, bks, bke, res_b, None) if np.any(jax.device_get(redos)) \
+                else np.array(touched)
             t[dense.cells(extra)] = True
             return pack_block_coords(dense.coords(np.flatnonzero(t)))
         walked = self._walk_blocks(ch, None, idx, bks, bke, res_b, [])
         return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
 
-    def _mark_segmented(self, ch, dense, res_b, shift):
-        """Dense-box block marks from segment rows (`rowwalk.plan_rows_np` of the block keys, at most
-        BLOCK_SEG_SLOTS blocks each) of the chunk's valid rays; None if a call asks for a redo."""
+    def _mark_segmented(self, ch, dense):
+        """Queue the dense-box block marks from segment rows (`rowwalk.plan_rows_np` of the block keys, at most
+        BLOCK_SEG_SLOTS blocks each) of the chunk's valid rays: (touched [G] bool, redo flags), device arrays."""
+        shift = int(self.p.block_dim).bit_length() - 1
+        res_b = self.p.resolution * int(self.p.block_dim)
         ray, axis, kbeg, kend = plan_rows_np(ch.ks >> shift, ch.ke >> shift, BLOCK_SEG_SLOTS, direction=ch.direction,
                                              valid=ch.valid)
         touched = self.to_walker(np.zeros(dense.grid.shape[0], bool))
@@ -331,9 +345,7 @@ class _Driver:
                 pad(axis[s0:s1]), pad(kbeg[s0:s1]), pad(kend[s0:s1], LAST_ROW), dense.bmin, dense.gdims, res_b,
                 BLOCK_SEG_SLOTS, self.p.region_dim, shift)
             redos.append(redo)
-        if np.any(jax.device_get(redos)):
-            return None
-        return np.array(touched)
+        return touched, redos
 
     def _walk_blocks(self, ch, dense, idx, bks, bke, res_b, walked):
         """Block walk with one row per ray in power-of-two slot buckets (the ordered walk as fallback): marks
@@ -644,28 +656,32 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
     # A software pipeline over chunks: chunk k+1 is filtered, block-walked, planned (state-free work, on the
     # walking device) and its blocks allocated while the devices still apply chunks k and k-1 (so the host's
     # allocation never leaves them idle); it is queued behind chunk k before chunk k-1's error words are read.
+    # Its filter was queued while chunk k was prepared, ahead of chunk k's walks, so that only its block marks
+    # wait for those.
 
-    def prepare(c0):
+    def prepare(c0, filtered):
         ch = _Chunk(rays.slice(c0, min(n, c0 + chunk)), drv.p, first=c0, device=drv.helper,
-                    pad_to=chunk if ordering == "batched" else 0)
+                    pad_to=chunk if ordering == "batched" else 0, filtered=filtered)
         bounds = drv.batch_bounds(ch)
         if c0 + ch.n < n and len(bounds) > 1 and ordering == "batched":
             # the last batch was cut by the chunk's end, not by its limits: it starts the next chunk
             ch.truncate(bounds.pop()[0])
+        c1 = c0 + ch.n
+        nxt = (c1, _filter_async(rays.slice(c1, min(n, c1 + chunk)), drv.p, drv.helper)) if c1 < n else None
+        dense, marks = drv.predict_chunk(ch)      # queued behind chunk k's walks: plan while they run
         for k, v in ch.stats().items():
             stats[k] += v
         batches = [drv.plan_batch(ch, b0, b1) for b0, b1 in bounds]
         stats["batches"] += len(batches)
-        return ch, batches, drv.use_chunk(*drv.predict_chunk(ch))
+        return (ch, batches, drv.use_chunk(dense, drv.predict_blocks(ch, dense, marks))), nxt
 
     pending = None
-    nxt = prepare(0)
-    while nxt is not None:
-        ch, batches, lk = nxt
+    ready, nxt = prepare(0, None)
+    while ready is not None:
+        ch, batches, lk = ready
         # queued behind the previous chunk before its error words are read, chained on its last one
         cur = drv.dispatch(_Pending(ch, batches, lk, pending.errs[-1] if pending else np.int32(0)), 0)
-        c1 = ch.first + ch.n
-        nxt = prepare(c1) if c1 < n else None
+        ready, nxt = prepare(*nxt) if nxt is not None else (None, None)
         if pending is not None:
             drv.finish(pending, after=cur)
             if bar is not None:

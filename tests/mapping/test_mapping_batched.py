@@ -165,7 +165,7 @@ def test_walks_on_a_second_device_give_the_same_map(monkeypatch):
     # after the next chunk has been predicted
     monkeypatch.setattr(api, "USE_HELPER_DEVICE", True)
     orig = api._Driver.predict_blocks
-    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, ch, dense: orig(self, ch, dense)[::2])
+    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, *a: orig(self, *a)[::2])
     redone = integrate(new_map(P_NDT, block_capacity=1), rays, "batched", batch_size=256)
     assert redone.stats.redos >= 3
     _same_maps(one, redone)
@@ -259,7 +259,7 @@ def test_unpredicted_block_is_allocated_and_redone(monkeypatch, ordering):
     rays = RayBatch(o, s, np.ones(3, np.float32), np.zeros(3, np.uint8))
     ref = integrate(new_map(P_NDT), rays, ordering)
     orig = api._Driver.predict_blocks
-    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, ch, dense: orig(self, ch, dense)[:1])
+    monkeypatch.setattr(api._Driver, "predict_blocks", lambda self, *a: orig(self, *a)[:1])
     got = integrate(new_map(P_NDT), rays, ordering)
     assert got.stats.redos > 0
     assert got.num_blocks == ref.num_blocks
