@@ -310,7 +310,7 @@ class _Driver:
         p = self.p
         shift = int(p.block_dim).bit_length() - 1
         idx = np.nonzero(ch.valid)[0]
-        bks, bke = ch.ks[idx] >> shift, ch.ke[idx] >> shift
+        bke = ch.ke[idx] >> shift
         extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
         res_b = p.resolution * int(p.block_dim)
         if not len(extra):      # no valid ray, no secondary sample
@@ -318,11 +318,11 @@ class _Driver:
         if dense is not None:
             touched, redos = marks
             # a row over its width or a seed outside the envelope (not seen yet): one row per ray
-            t = self._walk_blocks(ch, dense, idx, bks, bke, res_b, None) if np.any(jax.device_get(redos)) \
-                else np.array(touched)
+            t = self._walk_blocks(ch, dense, idx, ch.ks[idx] >> shift, bke, res_b, None) \
+                if np.any(jax.device_get(redos)) else np.array(touched)
             t[dense.cells(extra)] = True
             return pack_block_coords(dense.coords(np.flatnonzero(t)))
-        walked = self._walk_blocks(ch, None, idx, bks, bke, res_b, [])
+        walked = self._walk_blocks(ch, None, idx, ch.ks[idx] >> shift, bke, res_b, [])
         return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
 
     def _mark_segmented(self, ch, dense):
