@@ -198,8 +198,8 @@ class _Chunk:
         self._host = None
         self._on: dict = {}
 
-    _PER_RAY = ("start", "end", "direction", "ks", "ke", "valid", "clipped", "has_hit", "intensity", "finite", "steps", "sec_key",
-                "has_sec", "sec_range")
+    _PER_RAY = ("start", "end", "direction", "ks", "ke", "valid", "clipped", "has_hit", "intensity", "finite", "steps",
+                "sec_key", "has_sec", "sec_range")
 
     def truncate(self, n: int) -> None:
         """Keep the first n rays only (before the chunk is put on a device): the driver hands the rest to the

@@ -43,7 +43,7 @@ LAST_ROW = 1 << 30                       # kend of a ray's last row: it ends whe
 def split_rays_np(key_start, key_end, width: int, direction=None, valid=None):
     """Per ray [N]: (dominant axis A, A crossings per row K, number of rows), int64; see `plan_rows_np`.
     direction: optional [N, 3] float end - start (m) of the rays as walked, for the tighter bound on K.
-    valid: optional [N] bool; a ray that is not valid gets no rows (A = 0, K = 1, whatever its keys)."""
+    valid: optional [N] bool; a ray that is not valid gets no rows (whatever its keys; its A and K mean nothing)."""
     ks, ke = np.asarray(key_start), np.asarray(key_end)
     # per-column arithmetic: numpy's reductions over a minor axis of 3 (and its fancy indexing of [N, 3] rows)
     # cost ~10x more
