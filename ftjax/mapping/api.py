@@ -282,21 +282,24 @@ class _Driver:
 
     # ---- allocation -------------------------------------------------------------------------------------
     def predict_chunk(self, ch: _Chunk):
-        """The chunk's lookup box and its queued block marks: (DenseGrid or None, marks or None; for
-        `predict_blocks`). Reads no map state, so it can run while earlier chunks are being applied.
+        """The chunk's lookup box, its queued block marks and its sample and secondary-sample blocks: (DenseGrid or
+        None, marks or None, extra [K, 3] block keys; for `predict_blocks`). Reads no map state, so it can run
+        while earlier chunks are being applied.
 
         The blocks come from walking each ray at block resolution (`batched.mark_block_rows`), plus the sample and
         secondary-sample blocks. When the box of the chunk's block keys is small enough (`DenseGrid`), the walk
         marks a dense bool grid on the device and the lookup is that box; otherwise (rays kilometres apart) the
         walked keys come back to the host and the lookup is a compressed `LookupGrid`."""
         shift = int(self.p.block_dim).bit_length() - 1
-        keys = np.concatenate([ch.ks[ch.valid], ch.ke[ch.valid], ch.sec_key[ch.has_sec]]) >> shift
-        if not len(keys):
-            return None, None
+        bks, bke = ch.ks >> shift, ch.ke >> shift          # [n, 3] block keys of every ray's ends
+        extra = np.concatenate([bke[ch.valid], ch.sec_key[ch.has_sec] >> shift])
+        if not len(extra):      # no valid ray, no secondary sample
+            return None, None, extra
+        keys = np.concatenate([bks[ch.valid], extra])
         # per column: numpy's axis-0 reduction of an [N, 3] array costs ~20x more
         lo, hi = ([f(keys[:, a]) for a in range(3)] for f in (np.min, np.max))
         dense = DenseGrid.box(np.array(lo), np.array(hi))
-        return dense, (None if dense is None else self._mark_segmented(ch, dense))
+        return dense, (None if dense is None else self._mark_segmented(ch, dense, bks, bke)), extra
 
     def use_chunk(self, dense, packed: np.ndarray) -> "_Lookup":
         """Allocate the chunk's blocks (`predict_chunk`) and build its block -> slot lookup (made current)."""
@@ -304,34 +307,32 @@ class _Driver:
         self.ensure_blocks(packed)
         return self.lk
 
-    def predict_blocks(self, ch: _Chunk, dense, marks) -> np.ndarray:
-        """Unique packed keys of the blocks the chunk's walks, samples and secondary samples touch (dense, marks:
-        `predict_chunk`'s; waits for the marks)."""
+    def predict_blocks(self, ch: _Chunk, dense, marks, extra) -> np.ndarray:
+        """Unique packed keys of the blocks the chunk's walks, samples and secondary samples touch (dense, marks,
+        extra: `predict_chunk`'s; waits for the marks)."""
+        if not len(extra):
+            return np.zeros(0, np.int64)
         p = self.p
         shift = int(p.block_dim).bit_length() - 1
-        idx = np.nonzero(ch.valid)[0]
-        bke = ch.ke[idx] >> shift
-        extra = np.concatenate([bke, ch.sec_key[ch.has_sec] >> shift])
         res_b = p.resolution * int(p.block_dim)
-        if not len(extra):      # no valid ray, no secondary sample
-            return np.zeros(0, np.int64)
+        idx = np.nonzero(ch.valid)[0]
         if dense is not None:
             touched, redos = marks
             # a row over its width or a seed outside the envelope (not seen yet): one row per ray
-            t = self._walk_blocks(ch, dense, idx, ch.ks[idx] >> shift, bke, res_b, None) \
+            t = self._walk_blocks(ch, dense, idx, ch.ks[idx] >> shift, ch.ke[idx] >> shift, res_b, None) \
                 if np.any(jax.device_get(redos)) else np.array(touched)
             t[dense.cells(extra)] = True
             return pack_block_coords(dense.coords(np.flatnonzero(t)))
-        walked = self._walk_blocks(ch, None, idx, ch.ks[idx] >> shift, bke, res_b, [])
+        walked = self._walk_blocks(ch, None, idx, ch.ks[idx] >> shift, ch.ke[idx] >> shift, res_b, [])
         return np.unique(np.concatenate(walked + [pack_block_coords(extra)]))
 
-    def _mark_segmented(self, ch, dense):
-        """Queue the dense-box block marks from segment rows (`rowwalk.plan_rows_np` of the block keys, at most
-        BLOCK_SEG_SLOTS blocks each) of the chunk's valid rays: (touched [G] bool, redo flags), device arrays."""
+    def _mark_segmented(self, ch, dense, bks, bke):
+        """Queue the dense-box block marks from segment rows (`rowwalk.plan_rows_np` of the block keys bks, bke
+        [n, 3], at most BLOCK_SEG_SLOTS blocks each) of the chunk's valid rays: (touched [G] bool, redo flags),
+        device arrays."""
         shift = int(self.p.block_dim).bit_length() - 1
         res_b = self.p.resolution * int(self.p.block_dim)
-        ray, axis, kbeg, kend = plan_rows_np(ch.ks >> shift, ch.ke >> shift, BLOCK_SEG_SLOTS, direction=ch.direction,
-                                             valid=ch.valid)
+        ray, axis, kbeg, kend = plan_rows_np(bks, bke, BLOCK_SEG_SLOTS, direction=ch.direction, valid=ch.valid)
         touched = self.to_walker(np.zeros(dense.grid.shape[0], bool))
         w = ch.on(self.helper or self.main)
         redos = []
@@ -668,12 +669,12 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
             ch.truncate(bounds.pop()[0])
         c1 = c0 + ch.n
         nxt = (c1, _filter_async(rays.slice(c1, min(n, c1 + chunk)), drv.p, drv.helper)) if c1 < n else None
-        dense, marks = drv.predict_chunk(ch)      # queued behind chunk k's walks: plan while they run
+        predicted = drv.predict_chunk(ch)         # its marks queue behind chunk k's walks: plan while they run
         for k, v in ch.stats().items():
             stats[k] += v
         batches = [drv.plan_batch(ch, b0, b1) for b0, b1 in bounds]
         stats["batches"] += len(batches)
-        return (ch, batches, drv.use_chunk(dense, drv.predict_blocks(ch, dense, marks))), nxt
+        return (ch, batches, drv.use_chunk(predicted[0], drv.predict_blocks(ch, *predicted))), nxt
 
     pending = None
     ready, nxt = prepare(0, None)
