@@ -95,19 +95,6 @@ def _start_exit(start, end, key_start, params: MapParams, ax: int = -1):
     return jnp.clip(reduce3(jnp.minimum, t, ax), 0.0, length)
 
 
-def compact_sparse(mask, size: int):
-    """Flat indices of the True entries of mask [S] (S a multiple of 32), ascending, padded with S to `size`;
-    and their count (entries beyond `size` are dropped; the caller checks the count).
-
-    For sparse masks: the mask is packed into 32-bit words; each non-empty word writes its index at its first
-    output slot (the running popcount before it) and a running maximum hands every output k its word; a 5-step
-    popcount search finds the bit inside the word. The cost is ~S/32 word ops plus ~size, with no prefix sum
-    or scatter over all S entries (which cost ~10 ns per entry on CPU), and ~2x faster than a binary search
-    over the running popcounts for every output."""
-    words = pack_mask(mask)
-    return compact_words(words, size), words[3]
-
-
 def pack_bits(mask):
     """mask [S] bool (S a multiple of 32) -> [S/32] uint32: bit i % 32 of word i // 32 is mask[i]."""
     bits = mask.reshape(-1, 32).astype(U32) << jnp.arange(32, dtype=U32)
@@ -115,8 +102,8 @@ def pack_bits(mask):
 
 
 def pack_mask(mask):
-    """`compact_sparse`'s first half: mask [S] bool -> (word [S/32] uint32 (`pack_bits`), cnt, excl [S/32] int32
-    (popcounts and their exclusive running sum), total [] int32)."""
+    """`compact_words`'s input: mask [S] bool (S a multiple of 32) -> (word [S/32] uint32 (`pack_bits`), cnt,
+    excl [S/32] int32 (popcounts and their exclusive running sum), total [] int32: the True count)."""
     word = pack_bits(mask)
     cnt = lax.population_count(word).astype(jnp.int32)
     incl = jnp.cumsum(cnt)
@@ -124,7 +111,14 @@ def pack_mask(mask):
 
 
 def compact_words(words, size: int):
-    """`compact_sparse`'s second half: the indices [size] from `pack_mask`'s words."""
+    """Flat indices [size] int32 of the True entries of a mask, from its `pack_mask` words: ascending, padded
+    with S (entries beyond `size` are dropped; the caller checks the count, words[3]).
+
+    For sparse masks: each non-empty word writes its index at its first output slot (the running popcount
+    before it) and a running maximum hands every output k its word; a 5-step popcount search finds the bit
+    inside the word. The cost is ~S/32 word ops plus ~size, with no prefix sum or scatter over all S entries
+    (which cost ~10 ns per entry on CPU), and ~2x faster than a binary search over the running popcounts for
+    every output."""
     word, cnt, excl, total = words
     nw = word.shape[0]
     s = nw * 32

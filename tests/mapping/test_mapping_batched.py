@@ -380,10 +380,15 @@ def test_batched_compiles_a_few_shapes_once():
 
 
 @pytest.mark.parametrize("density", [0.0, 0.003, 0.05, 0.5, 1.0])
-def test_compact_sparse_matches_flatnonzero(density):
-    """The word-packed compaction of the miss op's NDT visits: every True index, ascending, padded with S; a
-    count above `size` whenever entries were dropped (then the first `size` are still the right ones)."""
-    from ftjax.mapping.batched import compact_sparse
+def test_compact_words_matches_flatnonzero(density):
+    """The word-packed compaction of the miss op's NDT visits (`pack_mask` then `compact_words`): every True
+    index, ascending, padded with S; a count above `size` whenever entries were dropped (then the first `size`
+    are still the right ones)."""
+    from ftjax.mapping.batched import compact_words, pack_mask
+
+    def compact_sparse(mask, size):
+        words = pack_mask(mask)
+        return compact_words(words, size), words[3]
 
     rng = np.random.default_rng(int(density * 1000))
     s = 32 * 97
