@@ -715,8 +715,6 @@ def integrate(m: VoxelMap, rays: RayBatch, ordering: str = "batched", batch_size
         bar.update(pending.ch.n)
     if bar is not None:
         bar.close()
-    if ordering == "batched":
-        drv.layers = drv.layers.replace(occ=B.clamp_occupancy(drv.layers.occ, params=drv.p))
     dt = time.perf_counter() - t0
     acc = drv.acc
     stats.update(block_growths=acc.get("block_growths", 0), redos=acc.get("redos", 0),

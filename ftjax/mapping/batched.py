@@ -252,8 +252,9 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits
     ndt_slots: static capacity K for the visits that need the NDT likelihood (voxels with >= sample_threshold
       samples); more sets NDT_OVERFLOW and the host redoes the op with a larger K. When K / NDT_FEW suffice,
       only that many are evaluated.
-    Occupancy is left *unclamped* below vmin here (increments <= 0 and the clamp are monotone, so clamping
-    later gives the same value); `clamp_occupancy` / the hit op clamp before anything reads a value.
+    Occupancy is clamped at vmin on every visit, as OHM does (the plain misses in the scatter's combiner; the
+    NDT increments, <= 0, are added in ray order and their voxels clamped once after, which is the same value:
+    increments <= 0 and the clamp are monotone), so a map value is never below vmin.
     Returns (occ, miss, trav, err).
     """
     C = occ.shape[0]
@@ -307,7 +308,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits
     else:
         prior = ()
     err_out = (err | bits).astype(jnp.int32)
-    m_val, zero, one = np.float32(params.miss_value), np.float32(0.0), np.uint32(1)
+    m_val, zero, one, vmin = np.float32(params.miss_value), np.float32(0.0), np.uint32(1), params.vmin
 
     def apply(occ, miss, trav, prior):
         # Every visit gets the plain miss (an unobserved voxel's first miss sets v = m, as OHM): one scatter over
@@ -317,7 +318,8 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits
         # The barrier keeps the prior-value gathers ahead of the in-place scatters (else XLA copies the layers).
         occ, miss, prior = lax.optimization_barrier((occ, miss, prior))
         # one variadic scatter for all the layers; the chords and rows serve as the combiners' ignored updates
-        layers, updates, fns = [occ], [chord], [lambda v, _: jnp.where(v == np.inf, zero, v) + m_val]
+        layers, updates, fns = [occ], [chord], [lambda v, _: jnp.maximum(jnp.where(v == np.inf, zero, v) + m_val,
+                                                                         vmin)]
         if params.ndt_tm:
             layers, updates, fns = layers + [miss], updates + [r], fns + [lambda v, _: v + one]
         if params.traversal:
@@ -332,6 +334,7 @@ def miss_op(occ, miss, trav, count, cov, mean_coord, err, rows, chord, walk_bits
             layers = scatter_combine(layers, nrow, prior, [SET] * len(layers))
             layers = scatter_combine(layers, nrow, inc, [ADD] * len(layers))
             occ, miss = layers if params.ndt_tm else (layers[0], miss)
+            occ = occ.at[nrow].apply(lambda v: jnp.maximum(v, vmin), mode="drop")
         return occ, miss, trav
 
     # a failed op (or one after a failed op) changes nothing
@@ -451,7 +454,7 @@ def _hits(L: Layers, sampled, ok, h, params: MapParams):
     st, en, centre, z = h["start"], h["end"], h["centre"], h["z"]
     kf = k.astype(F64)
 
-    v0 = jnp.maximum(L.occ[r], params.vmin)       # misses leave occupancy unclamped (see miss_op)
+    v0 = L.occ[r]
     n0 = L.count[r]
     coord0 = L.mean_coord[r]
     m0 = rules.mean_decode(coord0, res)
@@ -632,12 +635,6 @@ def hit_op(layers: Layers, sampled, err, prep, prep_bits, params: MapParams):
                        lambda L: L, sec)
         layers = layers.replace(sec_m2=sec[0], sec_range_q=sec[1], sec_count=sec[2])
     return layers, sampled, err_out
-
-
-@partial(jax.jit, static_argnames=("params",), donate_argnames=("occ",))
-def clamp_occupancy(occ, params: MapParams):
-    """Apply the deferred miss clamp `max(vmin, occ)` to every voxel (+inf stays +inf)."""
-    return jnp.maximum(occ, params.vmin)
 
 
 # ----------------------------------------------------------------------------------------------------------------

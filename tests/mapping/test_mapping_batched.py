@@ -114,6 +114,35 @@ def test_batched_equals_exact_occupancy_only_misses_and_hits_apart():
     assert np.isclose(a["occ"].max(), 3.511) and a["occ"].min() < -0.5   # both orderings clamp hits at vmax
 
 
+def test_ndt_misses_clamp_at_vmin_as_exact():
+    # NDT-TM map: a line of voxels gets samples from the side (exact ordering for both), then 300 rays along the
+    # line miss them (one batch, misses only: their end voxel is hit, never passed) until the NDT rule drives
+    # them to the clamp
+    rng = np.random.default_rng(11)
+    n_hit = 160
+    x = rng.uniform(0.2, 1.2, n_hit)
+    hit_end = np.stack([x, rng.uniform(0.32, 0.38, n_hit), rng.uniform(0.32, 0.38, n_hit)], 1)
+    hit_org = hit_end + np.array([0.0, 0.0, 1.0])
+    n = 300
+    o = np.stack([np.full(n, 0.05), rng.uniform(0.31, 0.39, n), rng.uniform(0.31, 0.39, n)], 1)
+    s = o + np.array([1.5, 0.0, 0.0])
+    first = RayBatch(hit_org, hit_end, rng.uniform(0, 50, n_hit).astype(np.float32), np.zeros(n_hit, np.uint8))
+    then = RayBatch(o, s, np.zeros(n, np.float32), np.zeros(n, np.uint8))
+    sampled = integrate(new_map(P_NDT), first, "exact")
+    tables = [voxel_table(integrate(integrate(new_map(P_NDT), first, "exact"), then, ordering))
+              for ordering in ("exact", "batched")]
+    assert np.count_nonzero(voxel_table(sampled)["count"] >= P_NDT.sample_threshold) >= 3
+    # every voxel but the end voxel, whose 300 samples in one batch get the batched hit phase's rounding
+    keep = [t["key"][:, 0] != t["key"][:, 0].max() for t in tables]
+    tables = [{k: v[m] for k, v in t.items()} for t, m in zip(tables, keep)]
+    tables_equal(*tables)
+    t = tables[1]
+    vmin = np.float32(P_NDT.vmin)
+    assert t["occ"].min() >= vmin
+    # the NDT rule drove sampled voxels to the clamp
+    assert np.count_nonzero((t["occ"] == vmin) & (t["count"] >= P_NDT.sample_threshold)) >= 3
+
+
 @pytest.mark.heavy
 def test_batched_structure_on_a_shared_scene():
     rays = scene_rays(1500, seed=11)
