@@ -63,6 +63,46 @@ def test_map_options_reach_the_map_params():
     assert a.ordering == "exact" and a.traj_txt == "t.txt"
 
 
+def test_map_config_sets_every_parameter_and_options_override_it(tmp_path):
+    from ftjax.cli import build_parser
+    from ftjax.commands.map_rays import map_params
+    from ftjax.errors import InputError
+
+    cfg = tmp_path / "m.yaml"
+    cfg.write_text("resolution: 0.2\nhit_prob: 0.7\nclamp_max: 10.0\nndt_tm: false\nsample_threshold: 5\n"
+                   "exclude_origin: true\n")
+    parse = build_parser().parse_args
+    p = map_params(parse(["map-rays", "r.txt", "--out", "v.csv", "--config", str(cfg)]))
+    assert (p.resolution, p.hit_prob, p.miss_prob, p.clamp_min, p.clamp_max) == (0.2, 0.7, 0.45, -2.0, 10.0)
+    assert (p.ndt, p.ndt_tm, p.sample_threshold, p.exclude_origin, p.traversal) == (True, False, 5, True, True)
+    p = map_params(parse(["map", "c.ply", "t.txt", "--out", "m", "--config", str(cfg), "--hit-prob", "0.8",
+                          "--clamp", "-3", "4", "--resolution", "0.05"]))
+    assert (p.resolution, p.hit_prob, p.clamp_min, p.clamp_max, p.ndt_tm, p.sample_threshold) == \
+        (0.05, 0.8, -3.0, 4.0, False, 5)
+    # a bad value names its source: the option that gave it, else the file
+    with pytest.raises(InputError, match="option --hit-prob"):
+        map_params(parse(["map-rays", "r.txt", "--out", "v.csv", "--config", str(cfg), "--hit-prob", "1.5"]))
+    cfg.write_text("hit_prob: 1.5\n")
+    with pytest.raises(InputError, match="m.yaml"):
+        map_params(parse(["map-rays", "r.txt", "--out", "v.csv", "--config", str(cfg)]))
+
+
+def test_map_rays_config_file_gives_the_options_map(tmp_path, capsys):
+    # the shared parameter set (ohmpop defaults + exclude-origin) from a file: the same map as from the flag
+    rays = tmp_path / "r.txt"
+    rays.write_text("0.05 0.05 0.05 0.55 0.05 0.05 10 0\n0.07 0.33 0.05 0.52 0.12 0.15 20 0\n")
+    cfg = tmp_path / "ohmpop_exclude.yaml"
+    cfg.write_text("exclude_origin: true\n")
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert main(["map-rays", str(rays), "--out", str(a)] + EXACT) == 0
+    assert main(["map-rays", str(rays), "--out", str(b), "--config", str(cfg), "--ordering", "exact",
+                 "--no-progress"]) == 0
+    assert a.read_text() == b.read_text() and len(read_csv(a)) >= 6
+    cfg.write_text("exclude_orgin: true\n")
+    err = _run_err(["map-rays", str(rays), "--out", str(b), "--config", str(cfg)], capsys)
+    assert "ohmpop_exclude.yaml" in err and "exclude_orgin" in err
+
+
 def _scene(tmp_path, n=120, seed=5):
     """A sensor 0.5 m above a ground patch, driving along x, some dual returns. Rays are kept short (< 16
     voxels walked) so that every default test shares the mapper's smallest step bucket (one compilation)."""

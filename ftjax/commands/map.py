@@ -105,7 +105,7 @@ def _run(args: argparse.Namespace) -> int:
         print(d if isinstance(d, str) else json.dumps(d, indent=1, default=str), file=sys.stderr)
     # ohmpop sets exclude-origin on every ray whenever return numbers are in use (primary rays included)
     uses_rn = src.describe()["mapper"]["exclude_origin"] if is_bag else src.uses_return_numbers
-    params = map_params(args, exclude_origin=bool(args.exclude_origin or uses_rn))
+    params = map_params(args, exclude_origin=uses_rn)
     from ftjax.mapping import integrate, new_map, save_map, write_voxels_csv, write_voxels_ply
 
     # the bag source shows its own bar over clouds; for a PLY the bar counts points

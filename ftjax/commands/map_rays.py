@@ -22,14 +22,18 @@ ORDERINGS = ("exact", "batched")
 
 
 def add_map_options(p: argparse.ArgumentParser) -> None:
-    """Mapping options common to `map-rays` and `map` (defaults: ohmpop's)."""
-    g = p.add_argument_group("map options (defaults: ohmpop / OHM)")
-    g.add_argument("--resolution", type=float, default=0.1, metavar="M", help="voxel edge in metres (default 0.1)")
-    g.add_argument("--hit-prob", type=float, default=0.9, metavar="P", help="hit probability (default 0.9)")
-    g.add_argument("--miss-prob", type=float, default=0.45, metavar="P", help="miss probability (default 0.45)")
-    g.add_argument("--clamp", type=float, nargs=2, default=(-2.0, 3.511), metavar=("MIN", "MAX"),
+    """Mapping options common to `map-rays` and `map` (defaults: ohmpop's, or a --config file's)."""
+    g = p.add_argument_group("map options (defaults: ohmpop / OHM, or the --config file's values)")
+    g.add_argument("--config", metavar="YAML",
+                   help="MapParams fields as YAML (e.g. configs/map_foresttrav_online.yaml): every mapping "
+                        "parameter; the options below override it where given")
+    g.add_argument("--resolution", type=float, default=None, metavar="M",
+                   help="voxel edge in metres (default 0.1)")
+    g.add_argument("--hit-prob", type=float, default=None, metavar="P", help="hit probability (default 0.9)")
+    g.add_argument("--miss-prob", type=float, default=None, metavar="P", help="miss probability (default 0.45)")
+    g.add_argument("--clamp", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="log-odds clamp range (default -2 3.511)")
-    g.add_argument("--ray-length-max", type=float, default=0.0, metavar="M",
+    g.add_argument("--ray-length-max", type=float, default=None, metavar="M",
                    help="clip rays longer than M metres; the clipped end voxel is free, not a hit (0 = no clip, "
                         "the default)")
     g.add_argument("--exclude-origin", action="store_true",
@@ -42,23 +46,36 @@ def add_map_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def map_params(args: argparse.Namespace, **overrides):
-    """MapParams from the shared options (NDT-TM, traversal, secondary on); bad values -> InputError."""
+_OPTIONS = {"resolution": "--resolution", "hit_prob": "--hit-prob", "miss_prob": "--miss-prob",
+            "clamp_min": "--clamp", "clamp_max": "--clamp", "ray_length_max": "--ray-length-max"}
+
+
+def map_params(args: argparse.Namespace, exclude_origin: bool = False):
+    """MapParams from the shared options: the --config file's fields (none: MapParams' defaults, which are
+    ohmpop's: NDT-TM, traversal and secondary samples on), then each option given on the command line.
+    exclude_origin: also switch exclude-origin on (`ftjax map` does when the cloud has return numbers).
+    Bad values -> InputError naming the option or the file and key."""
+    import dataclasses
+
+    from ftjax.config import load_map_params
     from ftjax.mapping.params import MapParams
 
-    kw = dict(resolution=args.resolution, hit_prob=args.hit_prob, miss_prob=args.miss_prob,
-              clamp_min=args.clamp[0], clamp_max=args.clamp[1], ray_length_max=args.ray_length_max,
-              exclude_origin=bool(args.exclude_origin), ndt=True, ndt_tm=True, traversal=True, secondary=True)
-    kw.update(overrides)
+    base = load_map_params(args.config) if args.config else MapParams()
+    kw = {k: v for k, v in dict(resolution=args.resolution, hit_prob=args.hit_prob, miss_prob=args.miss_prob,
+                                ray_length_max=args.ray_length_max).items() if v is not None}
+    if args.clamp is not None:
+        kw.update(clamp_min=args.clamp[0], clamp_max=args.clamp[1])
+    if args.exclude_origin or exclude_origin:
+        kw["exclude_origin"] = True
     if args.batch_size is not None and args.batch_size < 1:
         raise InputError(f"--batch-size {args.batch_size}: must be a positive number of rays")
     try:
-        return MapParams(**kw)
-    except ValueError as e:  # MapParams names the field and the rule; say which option that is
-        opt = {"resolution": "--resolution", "hit_prob": "--hit-prob", "miss_prob": "--miss-prob",
-               "clamp_min": "--clamp", "clamp_max": "--clamp", "ray_length_max": "--ray-length-max"}
+        return dataclasses.replace(base, **kw)
+    except ValueError as e:  # MapParams names the field and the rule; say which option (or file) set it
         field = str(e).split("=", 1)[0].removeprefix("MapParams.")
-        raise InputError(f"option {opt.get(field, field)}: {e}") from None
+        where = f"option {_OPTIONS[field]}" if field in kw and field in _OPTIONS else \
+            f"{args.config}" if args.config else f"option {_OPTIONS.get(field, field)}"
+        raise InputError(f"{where}: {e}") from None
 
 
 def check_output(out: str | Path) -> None:
