@@ -128,10 +128,8 @@ def test_ndt_misses_clamp_at_vmin_as_exact():
     s = o + np.array([1.5, 0.0, 0.0])
     first = RayBatch(hit_org, hit_end, rng.uniform(0, 50, n_hit).astype(np.float32), np.zeros(n_hit, np.uint8))
     then = RayBatch(o, s, np.zeros(n, np.float32), np.zeros(n, np.uint8))
-    sampled = integrate(new_map(P_NDT), first, "exact")
     tables = [voxel_table(integrate(integrate(new_map(P_NDT), first, "exact"), then, ordering))
               for ordering in ("exact", "batched")]
-    assert np.count_nonzero(voxel_table(sampled)["count"] >= P_NDT.sample_threshold) >= 3
     # every voxel but the end voxel, whose 300 samples in one batch get the batched hit phase's rounding
     keep = [t["key"][:, 0] != t["key"][:, 0].max() for t in tables]
     tables = [{k: v[m] for k, v in t.items()} for t, m in zip(tables, keep)]
@@ -139,7 +137,7 @@ def test_ndt_misses_clamp_at_vmin_as_exact():
     t = tables[1]
     vmin = np.float32(P_NDT.vmin)
     assert t["occ"].min() >= vmin
-    # the NDT rule drove sampled voxels to the clamp
+    # the NDT rule (voxels with >= sample_threshold samples) drove voxels to the clamp
     assert np.count_nonzero((t["occ"] == vmin) & (t["count"] >= P_NDT.sample_threshold)) >= 3
 
 
