@@ -18,6 +18,7 @@ everything succeeded. A one-line summary goes to stdout: points, rays, rejected,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -94,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
     is_bag = _is_bag(args.input)
     if is_bag and args.traj_txt:
         raise InputError(f"{args.input} is a bag: pass a trajectory file as --trajectory {args.traj_txt}")
-    map_params(args)  # validate the options and outputs before reading any data
+    params = map_params(args)  # validate the options and outputs before reading any data
     check_output(args.out)
     for extra in (args.voxels_csv, args.voxels_ply):
         if extra:
@@ -105,7 +106,8 @@ def _run(args: argparse.Namespace) -> int:
         print(d if isinstance(d, str) else json.dumps(d, indent=1, default=str), file=sys.stderr)
     # ohmpop sets exclude-origin on every ray whenever return numbers are in use (primary rays included)
     uses_rn = src.describe()["mapper"]["exclude_origin"] if is_bag else src.uses_return_numbers
-    params = map_params(args, exclude_origin=uses_rn)
+    if uses_rn:
+        params = dataclasses.replace(params, exclude_origin=True)
     from ftjax.mapping import integrate, new_map, save_map, write_voxels_csv, write_voxels_ply
 
     # the bag source shows its own bar over clouds; for a PLY the bar counts points

@@ -50,10 +50,9 @@ _OPTIONS = {"resolution": "--resolution", "hit_prob": "--hit-prob", "miss_prob":
             "clamp_min": "--clamp", "clamp_max": "--clamp", "ray_length_max": "--ray-length-max"}
 
 
-def map_params(args: argparse.Namespace, exclude_origin: bool = False):
+def map_params(args: argparse.Namespace):
     """MapParams from the shared options: the --config file's fields (none: MapParams' defaults, which are
     ohmpop's: NDT-TM, traversal and secondary samples on), then each option given on the command line.
-    exclude_origin: also switch exclude-origin on (`ftjax map` does when the cloud has return numbers).
     Bad values -> InputError naming the option or the file and key."""
     import dataclasses
 
@@ -65,7 +64,7 @@ def map_params(args: argparse.Namespace, exclude_origin: bool = False):
                                 ray_length_max=args.ray_length_max).items() if v is not None}
     if args.clamp is not None:
         kw.update(clamp_min=args.clamp[0], clamp_max=args.clamp[1])
-    if args.exclude_origin or exclude_origin:
+    if args.exclude_origin:
         kw["exclude_origin"] = True
     if args.batch_size is not None and args.batch_size < 1:
         raise InputError(f"--batch-size {args.batch_size}: must be a positive number of rays")
@@ -73,8 +72,7 @@ def map_params(args: argparse.Namespace, exclude_origin: bool = False):
         return dataclasses.replace(base, **kw)
     except ValueError as e:  # MapParams names the field and the rule; say which option (or file) set it
         field = str(e).split("=", 1)[0].removeprefix("MapParams.")
-        where = f"option {_OPTIONS[field]}" if field in kw and field in _OPTIONS else \
-            f"{args.config}" if args.config else f"option {_OPTIONS.get(field, field)}"
+        where = f"option {_OPTIONS[field]}" if field in kw and field in _OPTIONS else (args.config or "map options")
         raise InputError(f"{where}: {e}") from None
 
 
