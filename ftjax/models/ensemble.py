@@ -1,0 +1,118 @@
+"""An ensemble of E U-Nets as one pytree with a leading member axis, run with `jax.vmap`.
+
+The NNX module is split once into its graph definition (static, rebuilt from the config) and two states:
+`params` (nnx.Param) and `stats` (BatchNorm running statistics, nnx.BatchStat); every leaf carries the member
+axis E first. A forward pass merges one member's states into the graph, so `jax.vmap(forward)` runs all members
+over one shared geometry (the geometry and inputs broadcast) or over per-member batches.
+
+Combining members (`combine`): the paper's rule ("vote", default) is the mean of the members' binary decisions
+(p_e > 0.5); "mean_prob" is the reference code's mean softmax probability. Both return the population variance
+of the members' probabilities beside it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache, partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ftjax.errors import InputError
+from ftjax.models.unet import UNet, UNetConfig
+
+RULES = ("vote", "mean_prob")
+
+
+@lru_cache(maxsize=32)
+def graphdef(cfg: UNetConfig):
+    """The static graph definition of a UNet with this config (built abstractly, no weights computed)."""
+    abstract = nnx.eval_shape(lambda: UNet(cfg, rngs=nnx.Rngs(0)))
+    return nnx.split(abstract, nnx.Param, nnx.BatchStat)[0]
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Ensemble:
+    """cfg: static UNetConfig; params, stats: nnx.State pytrees whose leaves are [E, ...]."""
+
+    params: nnx.State
+    stats: nnx.State
+    cfg: UNetConfig = field(metadata=dict(static=True))
+
+    @property
+    def members(self) -> int:
+        return int(jax.tree.leaves(self.params)[0].shape[0])
+
+    def member(self, i: int) -> "Ensemble":
+        """Member i as a one-member ensemble."""
+        take = lambda a: a[i:i + 1]
+        return Ensemble(jax.tree.map(take, self.params), jax.tree.map(take, self.stats), self.cfg)
+
+
+def _init_one(cfg: UNetConfig, key):
+    model = UNet(cfg, rngs=nnx.Rngs(params=key))
+    _, params, stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return params, stats
+
+
+def member_keys(seed: int, members: int):
+    """The members' initialisation keys: fold_in(key(seed), e) for e = 0..E-1, so member e's weights do not
+    depend on how many members are trained beside it."""
+    base = jax.random.key(int(seed))
+    return jnp.stack([jax.random.fold_in(base, e) for e in range(members)])
+
+
+def init_ensemble(cfg: UNetConfig, members: int = 10, seed: int = 0, keys=None) -> Ensemble:
+    """E freshly initialised members (TorchSparse init). keys: [E] PRNG keys (default `member_keys(seed, E)`)."""
+    if keys is None:
+        keys = member_keys(seed, members)
+    params, stats = jax.jit(jax.vmap(partial(_init_one, cfg)))(keys)
+    return Ensemble(params, stats, cfg)
+
+
+def forward(cfg: UNetConfig, params, stats, geom, x, train: bool = False):
+    """One member: (logits [C_0, classes], new stats). Vmap it over members (params/stats leading axis)."""
+    model = nnx.merge(graphdef(cfg), params, stats)
+    logits = model(geom, x, train=train)
+    _, _, new_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return logits, new_stats
+
+
+def _member_probs(cfg, params, stats, geom, x):
+    logits, _ = forward(cfg, params, stats, geom, x, train=False)
+    return jax.nn.softmax(logits.astype(jnp.float32), axis=-1)[:, 1]
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _ensemble_probs(cfg, params, stats, geom, x):
+    return jax.vmap(_member_probs, in_axes=(None, 0, 0, None, None))(cfg, params, stats, geom, x)
+
+
+def ensemble_probs(ens: Ensemble, geom, x):
+    """[E, C_0] float32 traversable probabilities (softmax[:, 1]) of every member, eval mode, one shared geometry
+    and input x [C_0, F] (the same scaled features for every member)."""
+    return _ensemble_probs(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32))
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _ensemble_probs_per_member(cfg, params, stats, geom, x):
+    return jax.vmap(_member_probs, in_axes=(None, 0, 0, None, 0))(cfg, params, stats, geom, x)
+
+
+def ensemble_probs_scaled(ens: Ensemble, geom, x):
+    """As `ensemble_probs`, with per-member inputs x [E, C_0, F] (each member's own scaler applied)."""
+    return _ensemble_probs_per_member(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32))
+
+
+def combine(probs, rule: str = "vote"):
+    """probs [E, N] -> (prob [N], var [N]): "vote" = mean of (p > 0.5), "mean_prob" = mean p; var = population
+    variance of p over members."""
+    if rule not in RULES:
+        raise InputError(f"ensemble rule must be one of {RULES}, got {rule!r}")
+    p = jnp.asarray(probs, jnp.float32)
+    var = jnp.var(p, axis=0)
+    if rule == "vote":
+        return jnp.mean((p > 0.5).astype(jnp.float32), axis=0), var
+    return jnp.mean(p, axis=0), var

@@ -1,0 +1,105 @@
+"""Sparse 3x3x3 convolution over kernel maps (`geometry.py`), BatchNorm over valid rows, and the layer forms.
+
+A kernel map is a table of (output row, slot) entries, each naming an input row (or the padding index N_in, a
+zero row) and a kernel offset k. The weights are `W [27, C_in, C_out]`, TorchSparse's layout. Two forms compute
+`out[q] = sum over entries (q, in, k) of x[in] @ W[k]`, equal up to float32 summation order:
+
+* `segment_sum` (weight-first messages): H = x @ [W_0 | ... | W_26] ([N_in, 27 * C_out]), each entry's message
+  is H[in, k], and messages are summed into their output row with `jax.ops.segment_sum` (sorted segment ids).
+  It gathers 27-or-fewer C_out-wide rows per output row.
+* `im2col` (gather-first): the rows x[in] of each output row laid side by side ([N_out, K * C_in]) and one GEMM.
+  It gathers C_in-wide rows.
+
+On XLA:CPU the row gather is the bottleneck (`spec/sparse-conv-measurements.md`), so the cheaper form gathers
+fewer floats: im2col when C_in <= C_out, segment_sum otherwise (`form="auto"`, the default); the transposed
+stride-2 conv has 8 slots per fine row, of which only the parity-matching ones exist, and its offset varies per
+row, so it always runs as segment_sum.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+FORMS = ("auto", "im2col", "segment_sum")
+
+
+def _pad_row(x):
+    return jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)], axis=0)
+
+
+def _segment_sum_conv(x, rows, ks, weight):
+    """rows, ks: [N_out, S] int32 input rows (N_in = none) and kernel offsets; weight [27, C_in, C_out]."""
+    n_out, slots = rows.shape
+    n_in, cin = x.shape
+    kk, _, cout = weight.shape
+    h = _pad_row(x) @ jnp.transpose(weight, (1, 0, 2)).reshape(cin, kk * cout)      # [N_in + 1, 27 * C_out]
+    msg = h.reshape((n_in + 1) * kk, cout)[(rows * kk + ks).reshape(-1)]             # [N_out * S, C_out]
+    seg = jnp.repeat(jnp.arange(n_out, dtype=jnp.int32), slots)
+    return jax.ops.segment_sum(msg, seg, num_segments=n_out, indices_are_sorted=True)
+
+
+def _im2col_conv(x, table, weight):
+    """table: [N_out, 27] int32 input rows per offset (N_in = none)."""
+    n_out = table.shape[0]
+    kk, cin, cout = weight.shape
+    cols = _pad_row(x)[table]                                                       # [N_out, 27, C_in]
+    return cols.reshape(n_out, kk * cin) @ weight.reshape(kk * cin, cout)
+
+
+def conv_table(x, table, weight, form: str = "auto"):
+    """Convolution over a 27-column table (submanifold, strided, flipped head).
+
+    x: [N_in, C_in] float32 (padding rows may hold anything: tables never point at them); table: [N_out, 27]
+    int32 with N_in for an absent neighbour; weight: [27, C_in, C_out]. Returns [N_out, C_out].
+    """
+    if form not in FORMS:
+        raise ValueError(f"conv form must be one of {FORMS}, got {form!r}")
+    if form == "auto":
+        form = "im2col" if weight.shape[1] <= weight.shape[2] else "segment_sum"
+    if form == "im2col":
+        return _im2col_conv(x, table, weight)
+    ks = jnp.broadcast_to(jnp.arange(table.shape[1], dtype=jnp.int32), table.shape)
+    return _segment_sum_conv(x, table, ks, weight)
+
+
+def conv_pairs(x, rows, ks, weight, form: str = "segment_sum"):
+    """Convolution over an (input row, offset) slot list, e.g. the transposed stride-2 map `up_rows`/`up_k`.
+
+    x: [N_in, C_in]; rows, ks: [N_out, S] int32 (rows == N_in: no pair); weight [27, C_in, C_out]. form
+    "im2col" lays the slots out on 27 columns first (the same sums; kept to test the forms against each other).
+    """
+    if form in ("auto", "segment_sum"):
+        return _segment_sum_conv(x, rows, ks, weight)
+    if form != "im2col":
+        raise ValueError(f"conv form must be one of {FORMS}, got {form!r}")
+    n_in = x.shape[0]
+    n_out = rows.shape[0]
+    table = jnp.full((n_out, 27), n_in, jnp.int32)
+    ridx = jnp.broadcast_to(jnp.arange(n_out, dtype=jnp.int32)[:, None], rows.shape)
+    # an absent slot (rows == n_in) writes n_in, which is the "none" value anyway
+    table = table.at[ridx, jnp.where(rows < n_in, ks, 0)].min(rows)
+    return _im2col_conv(x, table, weight)
+
+
+def masked_batch_norm(x, mask, scale, bias, mean_r, var_r, train: bool, momentum: float = 0.1,
+                      eps: float = 1e-5):
+    """BatchNorm1d over the valid rows of x ([N, C], mask [N] bool), PyTorch semantics.
+
+    Training normalises with the valid rows' mean and biased variance and returns running statistics updated by
+    `momentum` (PyTorch's 0.1; Flax's decay 0.9) with the unbiased variance; eval uses mean_r/var_r. Returns
+    (y [N, C] with padding rows zero, new mean_r, new var_r).
+    """
+    m = mask.astype(x.dtype)[:, None]
+    if train:
+        n = jnp.sum(m)
+        nn = jnp.maximum(n, 1.0)
+        mean = jnp.sum(x * m, axis=0) / nn
+        var = jnp.sum(jnp.square((x - mean) * m), axis=0) / nn
+        unbiased = var * n / jnp.maximum(n - 1.0, 1.0)
+        has = n > 0
+        mean_r = jnp.where(has, (1 - momentum) * mean_r + momentum * mean, mean_r)
+        var_r = jnp.where(has, (1 - momentum) * var_r + momentum * unbiased, var_r)
+    else:
+        mean, var = mean_r, var_r
+    y = (x - mean) * jax.lax.rsqrt(var + eps) * scale + bias
+    return y * m, mean_r, var_r
