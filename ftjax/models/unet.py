@@ -20,7 +20,7 @@ import numpy as np
 from flax import nnx
 
 from ftjax.errors import InputError
-from ftjax.sparse.conv import conv_pairs, conv_table, masked_batch_norm
+from ftjax.sparse.conv import FORMS, conv_pairs, conv_table, masked_batch_norm
 
 SKIP_FLAGS = {
     "s0": (0, 0, 0, 0, 0, 0), "s1": (1, 0, 0, 0, 0, 0), "s2": (1, 1, 0, 0, 0, 0),
@@ -33,7 +33,8 @@ MODEL_NAMES = {5: "UNet5LMCD", 4: "UNet4LMCD", 3: "UNet3LMCD"}
 class UNetConfig:
     """levels: 3, 4 or 5 (UNet{L}LMCD); channels: c, the first layer's output channels (12 default, 16 as in the
     reference code); skip: skip key s0..s5; in_features: input channels; classes: logits per voxel; conv_form:
-    "auto", "im2col" or "segment_sum" (`ftjax.sparse.conv`; results equal up to float32 summation order)."""
+    "auto", "im2col", "segment_sum" or "weight_first" (`ftjax.sparse.conv`; results equal up to float32 summation
+    order)."""
 
     levels: int = 5
     channels: int = 12
@@ -49,8 +50,8 @@ class UNetConfig:
             raise InputError(f"model: skip must be one of {sorted(SKIP_FLAGS)}, got {self.skip!r}")
         if self.channels < 1 or self.in_features < 1 or self.classes < 2:
             raise InputError("model: channels and in_features must be >= 1 and classes >= 2")
-        if self.conv_form not in ("auto", "im2col", "segment_sum"):
-            raise InputError(f"model: conv_form must be auto, im2col or segment_sum, got {self.conv_form!r}")
+        if self.conv_form not in FORMS:
+            raise InputError(f"model: conv_form must be one of {FORMS}, got {self.conv_form!r}")
 
     @property
     def name(self) -> str:
@@ -165,8 +166,7 @@ class UNet(nnx.Module):
         for i in range(L - 1):
             lvl = L - 2 - i
             b = self.decoder[i]
-            out = conv_pairs(h, geom.up_rows[lvl], geom.up_k[lvl], b.conv.kernel[...],
-                             "im2col" if form == "im2col" else "segment_sum")
+            out = conv_pairs(h, geom.up_rows[lvl], geom.up_k[lvl], b.conv.kernel[...], form)
             h = block(b, h, geom.levels[lvl].mask, out)
             if flags[i]:
                 h = jnp.concatenate([h, skips[lvl]], axis=1)

@@ -1,39 +1,44 @@
 """Sparse 3x3x3 convolution over kernel maps (`geometry.py`), BatchNorm over valid rows, and the layer forms.
 
 A kernel map is a table of (output row, slot) entries, each naming an input row (or the padding index N_in, a
-zero row) and a kernel offset k. The weights are `W [27, C_in, C_out]`, TorchSparse's layout. Two forms compute
-`out[q] = sum over entries (q, in, k) of x[in] @ W[k]`, equal up to float32 summation order:
+zero row) and a kernel offset k. The weights are `W [27, C_in, C_out]`, TorchSparse's layout. Three forms
+compute `out[q] = sum over entries (q, in, k) of x[in] @ W[k]`, equal up to float32 summation order:
 
-* `segment_sum` (weight-first messages): H = x @ [W_0 | ... | W_26] ([N_in, 27 * C_out]), each entry's message
-  is H[in, k], and messages are summed into their output row with `jax.ops.segment_sum` (sorted segment ids).
-  It gathers 27-or-fewer C_out-wide rows per output row.
+* `segment_sum` (the neighbour convolution written as messages): H = x @ [W_0 | ... | W_26]
+  ([N_in, 27 * C_out]); each entry's message is H[in, k]; messages are summed into their output row with
+  `jax.ops.segment_sum` over sorted segment ids.
+* `weight_first`: the same messages; since every output row owns exactly S consecutive entries, the segment sum
+  is a reshape to [N_out, S, C_out] and a sum over S (a dense reduction; on XLA:CPU it measured the same as
+  `segment_sum`, which XLA lowers well for sorted ids).
 * `im2col` (gather-first): the rows x[in] of each output row laid side by side ([N_out, K * C_in]) and one GEMM.
-  It gathers C_in-wide rows.
 
 On XLA:CPU the row gather is the bottleneck (`spec/sparse-conv-measurements.md`), so the cheaper form gathers
-fewer floats: im2col when C_in <= C_out, segment_sum otherwise (`form="auto"`, the default); the transposed
-stride-2 conv has 8 slots per fine row, of which only the parity-matching ones exist, and its offset varies per
-row, so it always runs as segment_sum.
+fewer floats: im2col when C_in <= C_out, weight_first otherwise (`form="auto"`, the default, chosen by
+measurement on the CPU; `scripts/bench_unet.py` times every form). The transposed stride-2 conv has 8 slots per
+fine row, of which only the parity-matching ones exist, and its offset varies per row, so its im2col form first
+lays the slots out on 27 columns.
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-FORMS = ("auto", "im2col", "segment_sum")
+FORMS = ("auto", "im2col", "segment_sum", "weight_first")
 
 
 def _pad_row(x):
     return jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)], axis=0)
 
 
-def _segment_sum_conv(x, rows, ks, weight):
+def _message_conv(x, rows, ks, weight, segment_sum: bool):
     """rows, ks: [N_out, S] int32 input rows (N_in = none) and kernel offsets; weight [27, C_in, C_out]."""
     n_out, slots = rows.shape
     n_in, cin = x.shape
     kk, _, cout = weight.shape
     h = _pad_row(x) @ jnp.transpose(weight, (1, 0, 2)).reshape(cin, kk * cout)      # [N_in + 1, 27 * C_out]
     msg = h.reshape((n_in + 1) * kk, cout)[(rows * kk + ks).reshape(-1)]             # [N_out * S, C_out]
+    if not segment_sum:
+        return jnp.sum(msg.reshape(n_out, slots, cout), axis=1)
     seg = jnp.repeat(jnp.arange(n_out, dtype=jnp.int32), slots)
     return jax.ops.segment_sum(msg, seg, num_segments=n_out, indices_are_sorted=True)
 
@@ -55,23 +60,23 @@ def conv_table(x, table, weight, form: str = "auto"):
     if form not in FORMS:
         raise ValueError(f"conv form must be one of {FORMS}, got {form!r}")
     if form == "auto":
-        form = "im2col" if weight.shape[1] <= weight.shape[2] else "segment_sum"
+        form = "im2col" if weight.shape[1] <= weight.shape[2] else "weight_first"
     if form == "im2col":
         return _im2col_conv(x, table, weight)
     ks = jnp.broadcast_to(jnp.arange(table.shape[1], dtype=jnp.int32), table.shape)
-    return _segment_sum_conv(x, table, ks, weight)
+    return _message_conv(x, table, ks, weight, form == "segment_sum")
 
 
-def conv_pairs(x, rows, ks, weight, form: str = "segment_sum"):
+def conv_pairs(x, rows, ks, weight, form: str = "auto"):
     """Convolution over an (input row, offset) slot list, e.g. the transposed stride-2 map `up_rows`/`up_k`.
 
-    x: [N_in, C_in]; rows, ks: [N_out, S] int32 (rows == N_in: no pair); weight [27, C_in, C_out]. form
-    "im2col" lays the slots out on 27 columns first (the same sums; kept to test the forms against each other).
+    x: [N_in, C_in]; rows, ks: [N_out, S] int32 (rows == N_in: no pair); weight [27, C_in, C_out]. "auto" is
+    weight_first; "im2col" lays the slots out on 27 columns first (the same sums).
     """
-    if form in ("auto", "segment_sum"):
-        return _segment_sum_conv(x, rows, ks, weight)
-    if form != "im2col":
+    if form not in FORMS:
         raise ValueError(f"conv form must be one of {FORMS}, got {form!r}")
+    if form != "im2col":
+        return _message_conv(x, rows, ks, weight, form == "segment_sum")
     n_in = x.shape[0]
     n_out = rows.shape[0]
     table = jnp.full((n_out, 27), n_in, jnp.int32)

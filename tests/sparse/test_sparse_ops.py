@@ -119,7 +119,7 @@ def test_strided_sites_follow_torchsparse_rule_every_level_and_batch():
     assert alone < in_batch and alone == {s[1:] for s in torchsparse_sites(b, np.ones(len(b), int))}
 
 
-@pytest.mark.parametrize("form", ["im2col", "segment_sum"])
+@pytest.mark.parametrize("form", ["im2col", "segment_sum", "weight_first"])
 def test_submanifold_and_head_equal_dense(case, form):
     rng, coords, geom, spec, mask, n, cap = case
     cin, cout = 5, 7
@@ -137,7 +137,7 @@ def test_submanifold_and_head_equal_dense(case, form):
     close(np.asarray(head)[:n], ref_h)
 
 
-@pytest.mark.parametrize("form", ["im2col", "segment_sum"])
+@pytest.mark.parametrize("form", ["im2col", "segment_sum", "weight_first"])
 def test_strided_and_transposed_equal_dense(case, form):
     rng, coords, geom, spec, mask, n, cap = case
     cin, cout = 4, 6
@@ -194,7 +194,7 @@ def test_gradients_equal_dense(case):
             k = k.at[dx + 1, dy + 1, dz + 1].set(w27[i])
         return k
 
-    for form in ("im2col", "segment_sum"):
+    for form in ("im2col", "segment_sum", "weight_first"):
         def sp_loss_sub(xx, ww):
             return jnp.sum(conv_table(xx, geom.subm, ww, form)[:n] * r0)
 
@@ -232,7 +232,7 @@ def test_padding_rows_never_change_results(case):
     w = jnp.asarray(rng.normal(size=(27, 3, 5)).astype(np.float32))
     junk = x.copy()
     junk[n:] = 1e6 * rng.normal(size=(cap - n, 3))
-    for form in ("im2col", "segment_sum"):
+    for form in ("im2col", "segment_sum", "weight_first"):
         for table in (geom.subm, geom.down[0]):
             a = conv_table(jnp.asarray(x), table, w, form)
             b = conv_table(jnp.asarray(junk), table, w, form)
