@@ -336,9 +336,10 @@ def spec_for(n_rows: int, levels: int, coords=None, batch=None, num_batches: int
     return GeometrySpec(levels, tuple(caps), cells, num_batches)
 
 
-def grow_spec(spec: GeometrySpec, error: int) -> GeometrySpec:
-    """The next spec after a Geometry came back with `error`: overflowed row capacities and grids double.
-    Raises InputError for errors that growing cannot fix (duplicate voxels, bad batch ids)."""
+def grow_spec(spec: GeometrySpec, error: int, counts=None) -> GeometrySpec:
+    """The next spec after a Geometry came back with `error`: an overflowed level gets a bucket of 1.5 times its
+    capacity, or of its site count when `counts` (the Geometry's, [L] or [E, L]) is given; an overflowed grid
+    grows 4x. Raises InputError for errors that growing cannot fix (duplicate voxels, bad batch ids)."""
     error = int(error)
     if error & GeometryError.DUPLICATE:
         raise InputError("sparse input: two rows of one sample share a voxel; ForestTrav clouds hold one row per "
@@ -347,11 +348,12 @@ def grow_spec(spec: GeometrySpec, error: int) -> GeometrySpec:
         raise InputError(f"sparse input: batch ids outside [0, {spec.num_batches})")
     caps = list(spec.capacities)
     cells = list(spec.grid_cells)
+    need = None if counts is None else np.asarray(counts).reshape(-1, spec.levels).max(axis=0)
     for l in range(spec.levels):
         if error & (1 << l) and l > 0:
-            caps[l] = row_bucket(caps[l] * 1.5)
+            caps[l] = row_bucket(max(caps[l] * 1.5, 0 if need is None else need[l]))
         if error & (1 << (8 + l)):
-            cells[l] *= 2
+            cells[l] *= 4
     if max(cells) > (1 << 31) - 2:
         raise CapacityError("sparse input: the lookup grid would exceed 2**31 cells; predict in tiles "
                             "(ftjax.models.predict tiles large scenes)")
@@ -403,7 +405,7 @@ def build_geometry(coords, batch=None, levels: int = 5, spec: GeometrySpec | Non
         err = int(geom.error)
         if err == 0:
             return geom, spec, mask
-        spec = grow_spec(spec, err)
+        spec = grow_spec(spec, err, geom.counts)
         if spec.capacities[0] != len(pc):
             raise AssertionError("level 0 never grows")
     raise CapacityError(f"sparse input: geometry still overflows after {max_tries} growths (error {err:#x})")

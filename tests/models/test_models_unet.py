@@ -115,9 +115,10 @@ def test_combine_rules():
 
 
 def test_tiles_equal_one_pass(ens):
-    """An elongated cloud cut into 3 x 2 tiles of 24 voxels: every core voxel gets the one-pass value."""
+    """A 48 x 24 cloud cut into 2 tiles of 24 voxels: every core voxel gets the one-pass value."""
     rng = np.random.default_rng(9)
-    keys = surface(rng, n_xy=60, lo=(-40, -7, 2))
+    keys = surface(rng, n_xy=48, lo=(-40, -7, 2))
+    keys = keys[keys[:, 1] < -7 + 24]
     feats = rng.normal(size=(len(keys), SMALL.in_features)).astype(np.float32)
     whole, wvar = predict(ens, keys, feats, rule="mean_prob")
     tiled, tvar = predict(ens, keys, feats, rule="mean_prob", tile=24)

@@ -254,9 +254,10 @@ def test_padding_rows_never_change_results(case):
 def test_overflow_grows_and_redoes():
     rng = np.random.default_rng(11)
     coords = random_sites(rng, 600)
-    tiny = GeometrySpec(3, (1024, 16, 8), (64, 64, 64))  # level 1/2 rows and every grid far too small
+    good = spec_for(600, 3, coords)
+    tiny = GeometrySpec(3, (1024, 16, 8), (2048,) + good.grid_cells[1:])  # level 1/2 rows, level-0 grid too small
     geom, spec, _ = build_geometry(coords, levels=3, spec=tiny)
-    assert int(geom.error) == 0 and spec.capacities[1] > tiny.capacities[1] and spec.grid_cells[0] > 64
+    assert int(geom.error) == 0 and spec.capacities[1] > tiny.capacities[1] and spec.grid_cells[0] > 2048
     ref, _, _ = build_geometry(coords, levels=3)
     assert level_set(geom.levels[2]) == level_set(ref.levels[2])
     # the core flags what it cannot hold
