@@ -106,6 +106,44 @@ def ensemble_probs_scaled(ens: Ensemble, geom, x):
     return _ensemble_probs_per_member(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32))
 
 
+def fold_scalers(ens: Ensemble, mean, scale):
+    """Fold every member's feature scaler into its first convolution, so all members read one shared input.
+
+    mean, scale: [E, F] float (member e's StandardScaler). Returns (ensemble with in_features F + 1, center [F]
+    float64): feed it `shared_input(raw, center)`, i.e. [raw - center, 1] on valid rows. Member e's first layer
+    then computes sum_k ((x - mean_e) / scale_e)[n_k] W_e[k] exactly up to float32 rounding, because the conv is
+    linear: W'_e[k] = [W_e[k] / scale_e ; -((mean_e - center) / scale_e) W_e[k]]. A shared input lets the
+    vmapped first layer gather once for all members. center = the members' mean of means keeps x - center small.
+    """
+    mean = np.asarray(mean, np.float64)
+    scale = np.asarray(scale, np.float64)
+    e, f = mean.shape
+    if scale.shape != (e, f) or e != ens.members or f != ens.cfg.in_features:
+        raise InputError(f"fold_scalers: scalers {mean.shape}/{scale.shape} do not match {ens.members} members "
+                         f"x {ens.cfg.in_features} features")
+    center = mean.mean(axis=0)
+    pure = nnx.to_pure_dict(ens.params)
+    w = np.asarray(pure["encoder"][0]["conv"]["kernel"], np.float64)                   # [E, 27, F, c]
+    shift = (mean - center) / scale                                                     # [E, F]
+    w_in = w / scale[:, None, :, None]
+    w_one = -np.einsum("ef,ekfc->ekc", shift, w)[:, :, None, :]
+    pure["encoder"][0]["conv"]["kernel"] = jnp.asarray(np.concatenate([w_in, w_one], axis=2), jnp.float32)
+    cfg = ens.cfg.replace(in_features=f + 1)
+    params = jax.eval_shape(lambda: init_ensemble(cfg, e).params)
+    nnx.replace_by_pure_dict(params, pure)
+    return Ensemble(params, ens.stats, cfg), center
+
+
+def shared_input(raw, center, capacity: int | None = None) -> np.ndarray:
+    """[raw - center, 1] as float32 ([N, F + 1]), zero-padded to `capacity` rows: the input of `fold_scalers`."""
+    raw = np.asarray(raw, np.float64)
+    n = len(raw)
+    out = np.zeros((n if capacity is None else capacity, raw.shape[1] + 1), np.float32)
+    out[:n, :-1] = raw - center
+    out[:n, -1] = 1.0
+    return out
+
+
 def combine(probs, rule: str = "vote"):
     """probs [E, N] -> (prob [N], var [N]): "vote" = mean of (p > 0.5), "mean_prob" = mean p; var = population
     variance of p over members."""

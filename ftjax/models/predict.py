@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from ftjax.errors import InputError
-from ftjax.models.ensemble import Ensemble, combine, ensemble_probs, ensemble_probs_scaled
+from ftjax.models.ensemble import (Ensemble, combine, ensemble_probs, ensemble_probs_scaled, fold_scalers,
+                                   shared_input)
 from ftjax.sparse.geometry import build_geometry, pad_rows
 
 #: a cloud with more rows than this is predicted in tiles
@@ -65,13 +66,18 @@ def tile_plan(keys, tile: int, halo: int) -> list:
 
 
 def predict(ens: Ensemble, keys, features, rule: str = "vote", tile: int | None = None, halo: int | None = None,
-            max_rows: int = MAX_ROWS):
+            max_rows: int = MAX_ROWS, scalers=None):
     """Ensemble traversability of a voxel cloud: (prob [N] float32, var [N] float32, both numpy).
 
-    keys [N, 3] int (unique voxel keys), features [N, F] or [E, N, F] scaled (see `member_probs`). rule: "vote"
-    (the paper: mean of the members' p > 0.5) or "mean_prob". Clouds over `max_rows` rows (or any cloud when
-    `tile` is given) are predicted in xy tiles of `tile` voxels (default 256) with a halo of `halo` voxels.
+    keys [N, 3] int (unique voxel keys). features: [N, F] or [E, N, F] scaled (see `member_probs`), or, with
+    `scalers` = (mean [E, F], scale [E, F]), the raw [N, F] features: each member's scaler is then folded into
+    its first layer (`fold_scalers`) so that all members share one input. rule: "vote" (the paper: mean of the
+    members' p > 0.5) or "mean_prob". Clouds over `max_rows` rows (or any cloud when `tile` is given) are
+    predicted in xy tiles of `tile` voxels (default 256) with a halo of `halo` voxels.
     """
+    if scalers is not None:
+        ens, center = fold_scalers(ens, *scalers)
+        features = shared_input(features, center)
     keys = np.asarray(keys)
     if keys.ndim != 2 or keys.shape[1] != 3:
         raise InputError(f"predict: keys must be [N, 3], got {keys.shape}")

@@ -127,3 +127,16 @@ def test_tiles_equal_one_pass(ens):
     # a halo below the dependency radius does change voxels near tile edges (the test can fail)
     short, _ = predict(ens, keys, feats, rule="mean_prob", tile=24, halo=2)
     assert np.abs(short - whole).max() > 2e-5  # 4x the equality tolerance above
+
+
+def test_folded_scalers_equal_scaling_each_member(cloud, ens):
+    keys, _ = cloud
+    rng = np.random.default_rng(2)
+    raw = rng.normal(size=(len(keys), SMALL.in_features)) * 300 + 1000   # counts-like magnitudes
+    mean = raw.mean(0) + rng.normal(size=(ens.members, SMALL.in_features)) * 20
+    scale = raw.std(0) * (1 + 0.1 * rng.random((ens.members, SMALL.in_features)))
+    scaled = ((raw[None] - mean[:, None]) / scale[:, None]).astype(np.float32)
+    a, av = predict(ens, keys, scaled, rule="mean_prob")
+    b, bv = predict(ens, keys, raw, rule="mean_prob", scalers=(mean, scale))
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(bv, av, rtol=1e-3, atol=1e-8)
