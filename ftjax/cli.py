@@ -14,7 +14,7 @@ from pathlib import Path
 from ftjax.errors import FtjaxError
 
 #: subcommand modules under ftjax.commands, in help order
-COMMANDS = ["map_rays", "map", "simulate", "bag_info", "features", "dataset"]
+COMMANDS = ["map_rays", "map", "simulate", "bag_info", "features", "dataset", "train", "predict", "model_info"]
 
 
 def build_parser() -> argparse.ArgumentParser:

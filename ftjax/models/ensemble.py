@@ -2,8 +2,8 @@
 
 The NNX module is split once into its graph definition (static, rebuilt from the config) and two states:
 `params` (nnx.Param) and `stats` (BatchNorm running statistics, nnx.BatchStat); every leaf carries the member
-axis E first. A forward pass merges one member's states into the graph, so `jax.vmap(forward)` runs all members
-over one shared geometry (the geometry and inputs broadcast) or over per-member batches.
+axis E first. A forward pass merges one member's states into the graph, so `jax.vmap(forward)` (or `jax.lax.map`, see
+`member_axis`) runs all members over one shared geometry or over per-member batches.
 
 Combining members (`combine`): the paper's rule ("vote", default) is the mean of the members' binary decisions
 (p_e > 0.5); "mean_prob" is the reference code's mean softmax probability. Both return the population variance
@@ -11,6 +11,7 @@ of the members' probabilities beside it.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import lru_cache, partial
 
@@ -74,7 +75,7 @@ def init_ensemble(cfg: UNetConfig, members: int = 10, seed: int = 0, keys=None) 
 
 def forward(cfg: UNetConfig, params, stats, geom, x, train: bool = False):
     """One member: (logits [C_0, classes], new stats). Vmap it over members (params/stats leading axis)."""
-    model = nnx.merge(graphdef(cfg), params, stats)
+    model = nnx.merge(graphdef(cfg), params, stats, copy=True)  # fresh Variables: train mode may update them
     logits = model(geom, x, train=train)
     _, _, new_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     return logits, new_stats
@@ -85,25 +86,45 @@ def _member_probs(cfg, params, stats, geom, x):
     return jax.nn.softmax(logits.astype(jnp.float32), axis=-1)[:, 1]
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _ensemble_probs(cfg, params, stats, geom, x):
-    return jax.vmap(_member_probs, in_axes=(None, 0, 0, None, None))(cfg, params, stats, geom, x)
+def member_axis() -> str:
+    """How the members of an ensemble run: "vmap" (one batched program; the default off the CPU) or "map"
+    (`jax.lax.map`: the members one after another inside one jitted program; the CPU default). Measured on the
+    project's 2-core CPU: the 10-member forward pass on a 32k-voxel map took 0.87 s mapped against 1.40 s vmapped,
+    and a 4-member training step 4.1 s against 11 s (XLA:CPU's batched gathers and scatters are slow). Both give
+    the same numbers (tested). FTJAX_MEMBER_AXIS=vmap|map overrides."""
+    env = os.environ.get("FTJAX_MEMBER_AXIS")
+    if env in ("vmap", "map"):
+        return env
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def over_members(fn, args, axis: str | None = None):
+    """fn over the leading member axis of the pytree `args` (vmapped or mapped, `member_axis()`), stacked."""
+    if (axis or member_axis()) == "map":
+        return jax.lax.map(fn, args)
+    return jax.vmap(fn)(args)
+
+
+@partial(jax.jit, static_argnames=("cfg", "axis"))
+def _ensemble_probs(cfg, params, stats, geom, x, axis):
+    return over_members(lambda a: _member_probs(cfg, a[0], a[1], geom, x), (params, stats), axis)
 
 
 def ensemble_probs(ens: Ensemble, geom, x):
     """[E, C_0] float32 traversable probabilities (softmax[:, 1]) of every member, eval mode, one shared geometry
     and input x [C_0, F] (the same scaled features for every member)."""
-    return _ensemble_probs(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32))
+    return _ensemble_probs(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32), axis=member_axis())
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _ensemble_probs_per_member(cfg, params, stats, geom, x):
-    return jax.vmap(_member_probs, in_axes=(None, 0, 0, None, 0))(cfg, params, stats, geom, x)
+@partial(jax.jit, static_argnames=("cfg", "axis"))
+def _ensemble_probs_per_member(cfg, params, stats, geom, x, axis):
+    return over_members(lambda a: _member_probs(cfg, a[0], a[1], geom, a[2]), (params, stats, x), axis)
 
 
 def ensemble_probs_scaled(ens: Ensemble, geom, x):
     """As `ensemble_probs`, with per-member inputs x [E, C_0, F] (each member's own scaler applied)."""
-    return _ensemble_probs_per_member(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32))
+    return _ensemble_probs_per_member(ens.cfg, ens.params, ens.stats, geom, jnp.asarray(x, jnp.float32),
+                                      axis=member_axis())
 
 
 def fold_scalers(ens: Ensemble, mean, scale):

@@ -65,15 +65,14 @@ def tile_plan(keys, tile: int, halo: int) -> list:
     return out
 
 
-def predict(ens: Ensemble, keys, features, rule: str = "vote", tile: int | None = None, halo: int | None = None,
-            max_rows: int = MAX_ROWS, scalers=None):
-    """Ensemble traversability of a voxel cloud: (prob [N] float32, var [N] float32, both numpy).
+def all_member_probs(ens: Ensemble, keys, features, tile: int | None = None, halo: int | None = None,
+                     max_rows: int = MAX_ROWS, scalers=None) -> np.ndarray:
+    """[E, N] float32 probabilities of every member for a voxel cloud of any size.
 
     keys [N, 3] int (unique voxel keys). features: [N, F] or [E, N, F] scaled (see `member_probs`), or, with
     `scalers` = (mean [E, F], scale [E, F]), the raw [N, F] features: each member's scaler is then folded into
-    its first layer (`fold_scalers`) so that all members share one input. rule: "vote" (the paper: mean of the
-    members' p > 0.5) or "mean_prob". Clouds over `max_rows` rows (or any cloud when `tile` is given) are
-    predicted in xy tiles of `tile` voxels (default 256) with a halo of `halo` voxels.
+    its first layer (`fold_scalers`) so that all members share one input. Clouds over `max_rows` rows (or any
+    cloud when `tile` is given) go in xy tiles of `tile` voxels (default 256) with a halo of `halo` voxels.
     """
     if scalers is not None:
         ens, center = fold_scalers(ens, *scalers)
@@ -83,17 +82,20 @@ def predict(ens: Ensemble, keys, features, rule: str = "vote", tile: int | None 
         raise InputError(f"predict: keys must be [N, 3], got {keys.shape}")
     n = len(keys)
     if tile is None and n <= max_rows:
-        probs = member_probs(ens, keys, features)
-    else:
-        tile = 256 if tile is None else int(tile)
-        halo = 2 ** (ens.cfg.levels + 1) if halo is None else int(halo)
-        feats = np.asarray(features, np.float32)
-        cmin = keys.min(axis=0) if n else None
-        probs = np.zeros((ens.members, n), np.float32)
-        for core, rows in tile_plan(keys, tile, halo):
-            f = feats[..., rows, :]
-            p = member_probs(ens, keys[rows], f, cmin=cmin)
-            pos = np.searchsorted(rows, core)
-            probs[:, core] = p[:, pos]
-    prob, var = combine(probs, rule)
+        return member_probs(ens, keys, features)
+    tile = 256 if tile is None else int(tile)
+    halo = 2 ** (ens.cfg.levels + 1) if halo is None else int(halo)
+    feats = np.asarray(features, np.float32)
+    cmin = keys.min(axis=0) if n else None
+    probs = np.zeros((ens.members, n), np.float32)
+    for core, rows in tile_plan(keys, tile, halo):
+        p = member_probs(ens, keys[rows], feats[..., rows, :], cmin=cmin)
+        probs[:, core] = p[:, np.searchsorted(rows, core)]
+    return probs
+
+
+def predict(ens: Ensemble, keys, features, rule: str = "vote", **kw):
+    """Ensemble traversability of a voxel cloud: (prob [N] float32, var [N] float32, numpy). rule: "vote" (the
+    paper: mean of the members' p > 0.5) or "mean_prob"; the other arguments are `all_member_probs`'."""
+    prob, var = combine(all_member_probs(ens, keys, features, **kw), rule)
     return np.asarray(prob), np.asarray(var)

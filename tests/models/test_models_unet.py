@@ -89,7 +89,9 @@ def test_train_mode_statistics_ignore_padding(cloud, ens):
     assert np.all(np.asarray(la)[len(keys):] == 0)
 
 
-def test_vmapped_members_equal_each_member_alone(cloud, ens):
+@pytest.mark.parametrize("axis", ["vmap", "map"])
+def test_vmapped_members_equal_each_member_alone(cloud, ens, axis, monkeypatch):
+    monkeypatch.setenv("FTJAX_MEMBER_AXIS", axis)
     keys, feats = cloud
     p = member_probs(ens, keys, feats)
     for i in range(ens.members):
