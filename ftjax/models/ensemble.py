@@ -165,6 +165,28 @@ def shared_input(raw, center, capacity: int | None = None) -> np.ndarray:
     return out
 
 
+def shard_members(tree, devices=None):
+    """Place a pytree whose leaves carry the member axis E first (an Ensemble, a training state) with that axis
+    split over `devices` (default all of `jax.devices()`): a `NamedSharding` over a 1-D mesh named "members".
+    jitted steps then run each device's members there (with `member_axis()` "vmap": the SPMD partitioner splits
+    a vmapped axis, not a mapped loop). E must be a multiple of the device count. Across hosts, call
+    `jax.distributed.initialize()` first and pass `jax.devices()` (all hosts' devices)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(jax.devices() if devices is None else devices)
+    leaves = jax.tree.leaves(tree)
+    e = int(leaves[0].shape[0]) if leaves else 0
+    if e % len(devices):
+        raise InputError(f"shard_members: {e} members do not split evenly over {len(devices)} devices")
+    mesh = Mesh(np.asarray(devices), ("members",))
+
+    def put(a):
+        spec = PartitionSpec("members", *([None] * (a.ndim - 1)))
+        return jax.device_put(a, NamedSharding(mesh, spec))
+
+    return jax.tree.map(put, tree)
+
+
 def combine(probs, rule: str = "vote"):
     """probs [E, N] -> (prob [N], var [N]): "vote" = mean of (p > 0.5), "mean_prob" = mean p; var = population
     variance of p over members."""

@@ -505,6 +505,19 @@ class EpochResult:
     seconds: float
 
 
+def spread_members(ts: TrainState) -> TrainState:
+    """On several accelerators (GPUs of one or more hosts after `jax.distributed.initialize()`), the members
+    split over them (`ftjax.models.ensemble.shard_members`) when they divide evenly; unchanged on the CPU, whose
+    extra devices serve the mapper and whose members run mapped (`member_axis`)."""
+    from ftjax.models.ensemble import member_axis, shard_members
+
+    n = len(jax.devices())
+    e = int(jax.tree.leaves(ts.params)[0].shape[0])
+    if n < 2 or member_axis() != "vmap" or jax.default_backend() == "cpu" or e % n:
+        return ts
+    return shard_members(ts)
+
+
 def fit(cfg, folds, member_ids, ts: TrainState | None = None, progress: Progress | None = None,
         trainer: Trainer | None = None, on_epoch=None, bar=None):
     """Train the members `member_ids` (ensemble member e uses folds[e], a `folds.FoldData`) until cfg.max_epochs
@@ -519,6 +532,7 @@ def fit(cfg, folds, member_ids, ts: TrainState | None = None, progress: Progress
     if len(folds) != e:
         raise InputError(f"train: {len(folds)} folds for {e} members")
     ts = init_train_state(cfg, member_ids) if ts is None else ts
+    ts = spread_members(ts)
     progress = Progress.new(e) if progress is None else progress
     trainer = Trainer(cfg) if trainer is None else trainer
     b = cfg.batch_size

@@ -127,3 +127,24 @@ def test_training_learns(setup):
     assert progress.epoch >= 5
     assert np.all(progress.best_val_mcc > 0.3), progress.best_val_mcc
     assert trainer.compiles["train_step"] <= 2
+
+
+def test_member_axis_sharded_over_two_devices_equals_one_device(setup, monkeypatch):
+    """The training state split over the two forced CPU devices (tests/conftest.py), one member per device: the
+    step runs there and gives the one-device numbers."""
+    from ftjax.models.ensemble import shard_members
+
+    assert len(jax.devices()) == 2
+    monkeypatch.setenv("FTJAX_MEMBER_AXIS", "vmap")   # the SPMD partitioner splits a vmapped axis
+    cfg, data = setup
+    cfg = cfg.replace(lr=1e-4)   # as above: at lr 1e-2 Adam turns summation-order noise into 1e-4 relative
+    f0, f1 = data.folds
+    batches = [_batch(cfg, f0, 0, 0), _batch(cfg, f1, 1, 0)]
+    spec = _spec(cfg, Trainer(cfg), batches)
+    plain, _, _ = Trainer(cfg, fixed_spec=spec).train_step(init_train_state(cfg, [0, 1]), batches)
+    sharded = shard_members(init_train_state(cfg, [0, 1]))
+    out, _, _ = Trainer(cfg, fixed_spec=spec).train_step(sharded, batches)
+    leaf = jax.tree.leaves(out.params)[0]
+    assert len(leaf.sharding.device_set) == 2 and leaf.addressable_shards[0].data.shape[0] == 1
+    _assert_trees_close(out.params, plain.params)
+    _assert_trees_close(out.stats, plain.stats)
