@@ -1,6 +1,6 @@
 """Sparse U-Net benchmark on simulated forest local maps: prints ONE JSON object (progress goes to stderr).
 
-    python scripts/bench_unet.py            # full run (10-15 min on the shared 2-core box, scene cached)
+    python scripts/bench_unet.py            # full run (about 10 min on a 2-core CPU, scene cached)
     python scripts/bench_unet.py --quick    # smoke check: 10x10x2 map, small layer, 1-member train step
     pip install -e .[bench]                 # torch 2.13.0 (CPU) + spconv 2.3.8 for the peer rows
 
@@ -11,7 +11,8 @@ What it measures (every timed row after warm-up; no timed row ever comes from a 
   the world's ground truth. Built once in a subprocess and cached as an .npz under --cache-dir keyed by its
   parameters (`scene.cached` says which); the features are standardised over the scene.
 * Local maps cropped around the drive's middle pose: 10x10x2 m and 20x20x5 m (z from 0.5 m below the pose).
-  Per map: the 10-member ensemble (UNet5LMCD, c=12, eval mode, vmapped, one shared geometry), timed as ONE pass
+  Per map: the 10-member ensemble (UNet5LMCD, c=12, eval mode, members as `member_axis()` runs them, the
+  other way timed beside it, one shared geometry), timed as ONE pass
   = host arrays -> device + build_geometry_core (the geometry is built once per map and shared by the members;
   its time is inside the pass and also reported alone) + ensemble_probs; one member's forward (geometry
   prebuilt); voxels per level; FLOPs; compile counts (jax.monitoring backend compiles) for warm-up and timed.
@@ -21,12 +22,12 @@ What it measures (every timed row after warm-up; no timed row ever comes from a 
   checked numerically against ftjax), dense 3D conv over the bounding grid (XLA conv_general_dilated, torch
   conv3d), and the U-Net's first two layers sparse vs dense.
 * Training: ftjax.train's E-member step (augment, compact, geometry, fwd+bwd, Adam) on 3.2 m cubes of the same
-  map, 1 member at batch 64 and the 10-member vmapped step at a batch that fits memory and time; each in a
+  map, 1 member at batch 64 and the 10-member step at a batch that fits memory and time; each in a
   fresh process (a plain optax step in this script stands in when ftjax.train is missing).
 * Machine facts: versions, devices, cores, load average before/after, a 2048^3 f32 matmul probe before/after,
   peak RSS (VmHWM) of this process and of the children.
 
-The box is shared: repeats stop at --budget seconds per part (never below 3 passes per map); read differences
+On a shared machine, repeats stop at --budget seconds per part (never below 3 passes per map); read differences
 under ~1.5x between runs as noise, compare rows of one run.
 """
 from __future__ import annotations
@@ -331,13 +332,11 @@ def grid_of(keys) -> dict:
     return {"dims": dims, "cells": int(np.prod(dims)), "occupancy": round(len(k) / float(np.prod(dims)), 4)}
 
 
-# ------------------------------------------------------------------------------------------ the lead's API ----
+# ------------------------------------------------------------------------------------------ ftjax calls ----
 class Api:
-    """Thin adapter over ftjax.sparse / ftjax.models (records which call forms it found)."""
+    """The ftjax calls the benchmark makes, in one place."""
 
     def __init__(self):
-        import inspect
-
         import ftjax.models.ensemble as ens_mod
         import ftjax.sparse as sparse
         from ftjax.models import UNetConfig, count_params
@@ -346,22 +345,15 @@ class Api:
         self.ens_mod = ens_mod
         self.UNetConfig = UNetConfig
         self.count_params = count_params
-        self._init_params = list(inspect.signature(ens_mod.init_ensemble).parameters)
-        self.notes = []
 
     def init_ensemble(self, cfg, members: int, seed: int = 0):
-        f = self.ens_mod.init_ensemble
-        if len(self._init_params) > 1 and self._init_params[1] == "members":
-            return f(cfg, members=members, seed=seed)
-        return f(cfg, [seed * 1000 + e for e in range(members)])   # contract form: seeds or keys [E]
+        return self.ens_mod.init_ensemble(cfg, members=members, seed=seed)
 
     def forward_first_arg(self, ens):
-        # contract: forward(graphdef, ...); the code as found may take the config
-        return ens.graphdef if hasattr(ens, "graphdef") else ens.cfg
+        return ens.cfg
 
     def build_geometry(self, keys, levels: int):
-        out = self.sparse.build_geometry(np.asarray(keys, np.int32), None, levels)
-        geom, spec = out[0], out[1]
+        geom, spec, _ = self.sparse.build_geometry(np.asarray(keys, np.int32), None, levels)
         return geom, spec
 
     def geometry_fn(self, spec):
@@ -389,7 +381,7 @@ def pad_input(capacity: int, keys, feats):
 def unet_flops(api, cfg, geom) -> dict:
     """Per member and pass: useful GFLOP (2 · valid pairs · C_in · C_out, summed over the layers) and the GEMM
     GFLOP the layers execute in the forms the model picks (`ftjax.sparse.conv`: im2col GEMMs over the output
-    capacity rows × 27 C_in; segment_sum GEMMs over the input capacity rows × 27 C_out)."""
+    capacity rows × 27 C_in; weight_first / segment_sum GEMMs over the input capacity rows × 27 C_out)."""
     from ftjax.models.unet import layer_channels
 
     ch = layer_channels(cfg)
@@ -405,9 +397,9 @@ def unet_flops(api, cfg, geom) -> dict:
     def gemm(n_in, n_out, a, b, pairs_form=False):
         form = cfg.conv_form
         if pairs_form:
-            form = "im2col" if form == "im2col" else "segment_sum"
+            form = "im2col" if form == "im2col" else "weight_first"
         elif form == "auto":
-            form = "im2col" if a <= b else "segment_sum"
+            form = "im2col" if a <= b else "weight_first"
         return 2.0 * (n_out if form == "im2col" else n_in + 1) * 27 * a * b
 
     a, b = ch["encoder"][0]
@@ -432,7 +424,8 @@ def unet_flops(api, cfg, geom) -> dict:
 # --------------------------------------------------------------------------------------------- the U-Net ----
 def bench_map(api, ens, name: str, keys, feats, repeats: int, counter: CompileCounter,
               budget_s: float | None = None) -> dict:
-    """Ensemble forward (eval mode, vmapped, geometry shared) and one member's forward on one local map."""
+    """Ensemble forward (eval mode, members mapped or vmapped by `member_axis()`, the other way timed beside it,
+    geometry shared) and one member's forward on one local map."""
     import jax
     import jax.numpy as jnp
 
@@ -483,8 +476,20 @@ def bench_map(api, ens, name: str, keys, feats, repeats: int, counter: CompileCo
     res["member1_first_call_incl_compile_s"] = round(time.perf_counter() - t0, 3)
     res["member1_vs_ensemble_member0_max_abs_diff"] = float(np.max(np.abs(np.asarray(q)[:n] - pf[0])))
     m = counter.mark()
+    from ftjax.models.ensemble import _ensemble_probs, member_axis
+
+    axis = member_axis()
+    other = "vmap" if axis == "map" else "map"
+    res["member_axis"] = axis
+
+    def other_pass():
+        g = geom_fn(jnp.asarray(pc), jnp.asarray(pb), jnp.asarray(pm))
+        return _ensemble_probs(ens.cfg, ens.params, ens.stats, g, jnp.asarray(px), other).block_until_ready()
+
+    other_pass()  # compile outside the timed rounds
     rounds = interleaved({
         "ensemble_incl_geometry": (None, full_pass),
+        f"ensemble_{other}_incl_geometry": (None, other_pass),
         "geometry": (None, lambda: jax.block_until_ready(
             geom_fn(jnp.asarray(pc), jnp.asarray(pb), jnp.asarray(pm)))),
         "member1": (None, lambda: member_probs(p0, s0, gdev, xdev).block_until_ready()),
@@ -850,7 +855,7 @@ def _train_child(spec_json: str) -> None:
 
 def _ftjax_train_step(a, batches):
     """The project's E-member step (ftjax.train.loop.Trainer.train_step: augmentation, compaction, geometry,
-    fwd+bwd, Adam, all members vmapped in one jit)."""
+    fwd+bwd, Adam, all members in one jit)."""
     from ftjax.models import UNetConfig
     from ftjax.train.config import TrainConfig
     from ftjax.train.loop import Trainer, init_train_state
@@ -858,13 +863,8 @@ def _ftjax_train_step(a, batches):
     E, B = a["members"], a["batch"]
     cfg = TrainConfig(model=UNetConfig(**a["model"]), members=E, batch_size=B,
                       n_splits=max(2, E))
-    import inspect
-
     state = {"ts": init_train_state(cfg, list(range(E)))}
-    if "graphdef" in inspect.signature(Trainer.__init__).parameters:     # an earlier form of the API
-        tr = Trainer(cfg, state["ts"].graphdef)
-    else:
-        tr = Trainer(cfg)
+    tr = Trainer(cfg)
 
     def step():
         ts, loss, w = tr.train_step(state["ts"], batches)
@@ -874,11 +874,11 @@ def _ftjax_train_step(a, batches):
 
     step.state = state
 
-    return step, "ftjax.train.loop.Trainer.train_step (augmentation on, vmapped over members)"
+    return step, "ftjax.train.loop.Trainer.train_step (augmentation on, members by member_axis())"
 
 
 def _plain_train_step(a, batches):
-    """A plain optax step on the contract's forward (used when ftjax.train is not there): compact rows ->
+    """A plain optax step on `ftjax.models.ensemble.forward` (--quick's default: one compile): compact rows ->
     build_geometry_core -> forward(train=True) -> masked CE -> Adam; vmapped over members. No augmentation."""
     import jax
     import jax.numpy as jnp
@@ -1239,7 +1239,6 @@ def main(argv=None) -> None:
                                              res.get("cold_start_10x10x2")) if isinstance(v, dict)]
     res["peak_rss_children_mib"] = max([k for k in kids if k is not None], default=None)   # their own VmHWM
     res["compiles_total"] = {"count": counter.count, "seconds": round(counter.seconds, 1)}
-    res["api_notes"] = api.notes
     res["wall_s"] = round(time.perf_counter() - t_start, 1)
     text = json.dumps(res)
     if args.out:

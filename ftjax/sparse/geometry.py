@@ -39,6 +39,8 @@ from ftjax.errors import CapacityError, InputError
 #: [27, 3] int32 (dx, dy, dz), TorchSparse v2.0 order: x fastest, then y, then z
 OFFSETS = np.array([(dx, dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.int32)
 MARGIN = 2
+#: [8, 3] int32: slot j takes floor(x / 2) + SLOTS[j] per axis (the two coarse sites an axis can reach)
+SLOTS = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)], np.int32)
 
 
 class GeometryError(enum.IntFlag):
@@ -149,8 +151,7 @@ def _coarse_sites(coords, batch, mask, frame_c, cells_c, cap_c, cmin):
     """TorchSparse v2.0's stride-2 output sites of one level: (Level, count)."""
     lo = jnp.floor_divide(coords, 2)
     hi = lo + (coords & 1)                                       # ceil(x / 2)
-    sel = jnp.asarray([[(j >> a) & 1 for a in range(3)] for j in range(8)], jnp.int32)  # [8, 3]
-    cand = jnp.where(sel[None] == 1, hi[:, None, :], lo[:, None, :])                    # [C, 8, 3]
+    cand = jnp.where(jnp.asarray(SLOTS)[None] == 1, hi[:, None, :], lo[:, None, :])      # [C, 8, 3]
     ok = mask[:, None] & jnp.all(2 * cand >= cmin, axis=-1)      # p = 2q >= coords_min (TorchSparse filter)
     bb = jnp.broadcast_to(batch[:, None], ok.shape)
     idx = _flat(frame_c, cand, bb, ok, cells_c).reshape(-1)
@@ -234,7 +235,7 @@ def build_geometry_core(coords, batch, mask, spec: GeometrySpec, cmin=None) -> G
         bc = jnp.broadcast_to(coarse.batch[:, None], p.shape[:2])
         down.append(_lookup(grids[l], frames[l], p, bc, mc, spec.grid_cells[l], cap_f))
         # up: fine x takes coarse floor(x/2) + j per axis, j = 1 only for odd x; d = x - 2q
-        sel = jnp.asarray([[(j >> a) & 1 for a in range(3)] for j in range(8)], jnp.int32)
+        sel = jnp.asarray(SLOTS)
         odd = fine.coords & 1
         q = jnp.floor_divide(fine.coords, 2)[:, None, :] + sel[None]
         ok = fine.mask[:, None] & jnp.all((sel[None] == 0) | (odd[:, None, :] == 1), axis=-1)
@@ -268,7 +269,7 @@ def level_counts(coords, batch=None, levels: int = 5, cmin=None) -> list:
     c = np.asarray(coords, np.int64).reshape(-1, 3)
     b = np.zeros(len(c), np.int64) if batch is None else np.asarray(batch, np.int64).reshape(-1)
     counts = [len(c)]
-    sel = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)], np.int64)
+    sel = SLOTS.astype(np.int64)
     for _ in range(levels - 1):
         if len(c) == 0:
             counts.append(0)

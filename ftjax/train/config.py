@@ -20,14 +20,26 @@ from ftjax.data.folds import CV_SEED, CV_SPLITS
 from ftjax.errors import InputError
 
 
-def _unet_config_cls():
+def _default_model():
     from ftjax.models.unet import UNetConfig
 
-    return UNetConfig
+    return UNetConfig()
 
 
-def _default_model():
-    return _unet_config_cls()()
+def _check_fields(data, cls, source: str, prefix: str = ""):
+    """data (None = empty) as a dict of `cls`'s fields, or InputError naming `source`, the key and the valid keys.
+    prefix: the section's name in messages ("model." ...)."""
+    if data is None:
+        data = {}
+    what = f"{prefix.rstrip('.')}: " if prefix else ""
+    if not isinstance(data, dict):
+        raise InputError(f"{source}: {what}expected a mapping of {cls.__name__} fields, got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(map(str, set(data) - names))
+    if unknown:
+        raise InputError(f"{source}: unknown key(s) {', '.join(prefix + u for u in unknown)}; valid "
+                         f"{prefix.rstrip('.') + ' ' if prefix else ''}keys: {', '.join(sorted(names))}")
+    return dict(data)
 
 
 @dataclass(frozen=True)
@@ -148,15 +160,7 @@ class TrainConfig:
     @staticmethod
     def from_dict(data, source: str = "config") -> "TrainConfig":
         """A TrainConfig from a mapping of (a subset of) its fields; InputError naming `source` and the key."""
-        if data is None:
-            data = {}
-        if not isinstance(data, dict):
-            raise InputError(f"{source}: expected a mapping of training fields, got {type(data).__name__}")
-        names = {f.name for f in dataclasses.fields(TrainConfig)}
-        unknown = sorted(map(str, set(data) - names))
-        if unknown:
-            raise InputError(f"{source}: unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(names))}")
-        kw = dict(data)
+        kw = _check_fields(data, TrainConfig, source)
         feats = kw.get("feature_set", TrainConfig.feature_set)
         if "model" in kw or "feature_set" in kw:
             kw["model"] = _model_from(kw.get("model"), feats, source)
@@ -200,48 +204,27 @@ class TrainConfig:
 
 
 def _model_dict(m) -> dict:
-    if hasattr(m, "to_dict"):
-        d = dict(m.to_dict())
-    else:
-        d = dataclasses.asdict(m)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in m.to_dict().items()}
 
 
 def _model_from(data, feats, source):
     from ftjax.features.sets import feature_set
+    from ftjax.models.unet import UNetConfig
 
-    cls = _unet_config_cls()
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: model: expected a mapping of UNetConfig fields, got {type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(map(str, set(data) - names))
-    if unknown:
-        raise InputError(f"{source}: unknown key(s) model.{', model.'.join(unknown)}; valid model keys: "
-                         f"{', '.join(sorted(names))}")
-    d = dict(data)
+    d = _check_fields(data, UNetConfig, source, "model.")
     if "in_features" not in d and isinstance(feats, str):
         try:
             d["in_features"] = len(feature_set(feats))
         except KeyError:
             pass  # reported by TrainConfig.validate with the key's name
     try:
-        return cls.from_dict(d) if hasattr(cls, "from_dict") else cls(**d)
+        return UNetConfig.from_dict(d)
     except (TypeError, ValueError) as e:
         raise InputError(f"{source}: model: {e}") from None
 
 
 def _augment_from(data, source):
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: augmentation: expected a mapping of AugmentConfig fields, got "
-                         f"{type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(AugmentConfig)}
-    unknown = sorted(map(str, set(data) - names))
-    if unknown:
-        raise InputError(f"{source}: unknown key(s) augmentation.{', augmentation.'.join(unknown)}; valid "
-                         f"augmentation keys: {', '.join(sorted(names))}")
-    d = dict(data)
+    d = _check_fields(data, AugmentConfig, source, "augmentation.")
     for k in ("rotation_turns", "translation_voxels"):
         if k in d and not isinstance(d[k], (list, tuple)):
             raise InputError(f"{source}: augmentation.{k}: must be a list of integers, got {d[k]!r}")

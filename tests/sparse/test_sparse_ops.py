@@ -46,7 +46,7 @@ def dense_kernel(w):
 class Dense:
     """Sites embedded in a dense grid with an even origin."""
 
-    def __init__(self, coords, feats, shape_pad=4):
+    def __init__(self, coords, feats):
         self.origin = (np.floor_divide(coords.min(0), 4) * 4 - 4).astype(np.int64)
         self.shape = tuple(int(s) for s in ((coords.max(0) - self.origin) // 4 * 4 + 8))
         self.grid = np.zeros((1,) + self.shape + (feats.shape[1],), np.float64)
@@ -119,15 +119,21 @@ def test_strided_sites_follow_torchsparse_rule_every_level_and_batch():
     assert alone < in_batch and alone == {s[1:] for s in torchsparse_sites(b, np.ones(len(b), int))}
 
 
-@pytest.mark.parametrize("form", ["im2col", "segment_sum", "weight_first"])
-def test_submanifold_and_head_equal_dense(case, form):
+def layer_case(case, cin, cout):
+    """Random features x [n, cin] (and zero-padded to the capacity, xp), weights w [27, cin, cout], and the dense
+    embedding of x."""
     rng, coords, geom, spec, mask, n, cap = case
-    cin, cout = 5, 7
     x = rng.normal(size=(n, cin)).astype(np.float32)
     w = (rng.normal(size=(27, cin, cout)) / 10).astype(np.float32)
     xp = np.zeros((cap, cin), np.float32)
     xp[:n] = x
-    d = Dense(coords, x)
+    return x, w, xp, Dense(coords, x)
+
+
+@pytest.mark.parametrize("form", ["im2col", "segment_sum", "weight_first"])
+def test_submanifold_and_head_equal_dense(case, form):
+    rng, coords, geom, spec, mask, n, cap = case
+    x, w, xp, d = layer_case(case, 5, 7)
     out = conv_table(jnp.asarray(xp), geom.subm, jnp.asarray(w), form)
     ref = d.at(conv_same(d.grid, dense_kernel(w.astype(np.float64))), coords, d.origin)
     close(np.asarray(out)[:n], ref)
@@ -141,11 +147,7 @@ def test_submanifold_and_head_equal_dense(case, form):
 def test_strided_and_transposed_equal_dense(case, form):
     rng, coords, geom, spec, mask, n, cap = case
     cin, cout = 4, 6
-    x = rng.normal(size=(n, cin)).astype(np.float32)
-    w = (rng.normal(size=(27, cin, cout)) / 10).astype(np.float32)
-    xp = np.zeros((cap, cin), np.float32)
-    xp[:n] = x
-    d = Dense(coords, x)
+    x, w, xp, d = layer_case(case, cin, cout)
     lev1 = geom.levels[1]
     m1 = np.asarray(lev1.mask)
     c1 = np.asarray(lev1.coords)[m1]
@@ -173,11 +175,7 @@ def test_gradients_equal_dense(case):
     """d/dx and d/dW of sum(r * conv(x, W)) for submanifold, strided and transposed against the dense ops."""
     rng, coords, geom, spec, mask, n, cap = case
     cin, cout = 3, 4
-    x = rng.normal(size=(n, cin)).astype(np.float32)
-    w = (rng.normal(size=(27, cin, cout)) / 10).astype(np.float32)
-    xp = np.zeros((cap, cin), np.float32)
-    xp[:n] = x
-    d = Dense(coords, x)
+    x, w, xp, d = layer_case(case, cin, cout)
     m1 = np.asarray(geom.levels[1].mask)
     c1 = np.asarray(geom.levels[1].coords)[m1]
     r0 = rng.normal(size=(n, cout))
