@@ -12,8 +12,9 @@ compute `out[q] = sum over entries (q, in, k) of x[in] @ W[k]`, equal up to floa
   `segment_sum`, which XLA lowers well for sorted ids).
 * `im2col` (gather-first): the rows x[in] of each output row laid side by side ([N_out, K * C_in]) and one GEMM.
 
-On XLA:CPU the row gather is the bottleneck (`spec/sparse-conv-measurements.md`), so the cheaper form gathers
-fewer floats: im2col when C_in <= C_out, weight_first otherwise (`form="auto"`, the default, chosen by
+Both gathering forms run over chunks of output rows (`lax.map`, ~8 MB of gathered floats a chunk), so the
+gathered block is consumed from cache: on one 50k-voxel 32 -> 32 submanifold layer this took im2col's forward
+pass from 113 ms to 23 ms on the project's 2-core CPU. The cheaper form gathers fewer floats: im2col when C_in <= C_out, weight_first otherwise (`form="auto"`, the default, chosen by
 measurement on the CPU; `scripts/bench_unet.py` times every form). The transposed stride-2 conv has 8 slots per
 fine row, of which only the parity-matching ones exist, and its offset varies per row, so its im2col form first
 lays the slots out on 27 columns.
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 FORMS = ("auto", "im2col", "segment_sum", "weight_first")
 
@@ -30,25 +32,55 @@ def _pad_row(x):
     return jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)], axis=0)
 
 
+#: gathered floats per chunk of output rows (~8 MB): the gathered block stays in cache while its GEMM or sum
+#: reads it, instead of a [N_out, 27 * C] matrix making a round trip through memory
+CHUNK_FLOATS = 1 << 21
+
+
+def chunk_rows(n_out: int, width: int) -> int:
+    """Output rows per chunk for `width` gathered floats per row: a power of two in [256, 8192], or n_out."""
+    c = int(np.clip(1 << int(np.round(np.log2(max(CHUNK_FLOATS / max(width, 1), 1.0)))), 256, 8192))
+    return n_out if n_out <= c else c
+
+
+def _by_chunks(fn, chunk: int, tables, fills):
+    """fn(*table_chunks) over row chunks of the [N_out, ...] int tables (`lax.map`), concatenated back to N_out
+    rows; the last chunk is padded with rows of `fills` (one value per table) and the padding cut off."""
+    n_out = tables[0].shape[0]
+    if chunk >= n_out:
+        return fn(*tables)
+    n_pad = -(-n_out // chunk) * chunk
+
+    def pad(t, fill):
+        extra = jnp.full((n_pad - n_out,) + t.shape[1:], fill, t.dtype)
+        return jnp.concatenate([t, extra]).reshape((n_pad // chunk, chunk) + t.shape[1:])
+
+    out = jax.lax.map(lambda ts: fn(*ts), tuple(pad(t, f) for t, f in zip(tables, fills)))
+    return out.reshape((n_pad,) + out.shape[2:])[:n_out]
+
+
 def _message_conv(x, rows, ks, weight, segment_sum: bool):
     """rows, ks: [N_out, S] int32 input rows (N_in = none) and kernel offsets; weight [27, C_in, C_out]."""
     n_out, slots = rows.shape
     n_in, cin = x.shape
     kk, _, cout = weight.shape
     h = _pad_row(x) @ jnp.transpose(weight, (1, 0, 2)).reshape(cin, kk * cout)      # [N_in + 1, 27 * C_out]
-    msg = h.reshape((n_in + 1) * kk, cout)[(rows * kk + ks).reshape(-1)]             # [N_out * S, C_out]
-    if not segment_sum:
-        return jnp.sum(msg.reshape(n_out, slots, cout), axis=1)
-    seg = jnp.repeat(jnp.arange(n_out, dtype=jnp.int32), slots)
-    return jax.ops.segment_sum(msg, seg, num_segments=n_out, indices_are_sorted=True)
+    h = h.reshape((n_in + 1) * kk, cout)
+    if segment_sum:
+        msg = h[(rows * kk + ks).reshape(-1)]                                        # [N_out * S, C_out]
+        seg = jnp.repeat(jnp.arange(n_out, dtype=jnp.int32), slots)
+        return jax.ops.segment_sum(msg, seg, num_segments=n_out, indices_are_sorted=True)
+    return _by_chunks(lambda r, k: jnp.sum(h[r * kk + k], axis=1), chunk_rows(n_out, slots * cout), (rows, ks),
+                      (n_in, 0))
 
 
 def _im2col_conv(x, table, weight):
     """table: [N_out, 27] int32 input rows per offset (N_in = none)."""
-    n_out = table.shape[0]
     kk, cin, cout = weight.shape
-    cols = _pad_row(x)[table]                                                       # [N_out, 27, C_in]
-    return cols.reshape(n_out, kk * cin) @ weight.reshape(kk * cin, cout)
+    xp = _pad_row(x)
+    w = weight.reshape(kk * cin, cout)
+    return _by_chunks(lambda t: xp[t].reshape(t.shape[0], kk * cin) @ w, chunk_rows(table.shape[0], kk * cin),
+                      (table,), (x.shape[0],))
 
 
 def conv_table(x, table, weight, form: str = "auto"):
