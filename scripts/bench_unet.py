@@ -363,6 +363,8 @@ class Api:
         return jax.jit(lambda c, b, m: core(c, b, m, spec))
 
     def conv(self, x, table, w, form):
+        if form == "submanifold":   # im2col with the submanifold map's symmetric backward pass
+            return self.sparse.conv_submanifold(x, table, w, "im2col")
         return self.sparse.conv_table(x, table, w, form)
 
 
@@ -562,8 +564,9 @@ def bench_layer(api, keys, c: int, rounds: int, reps: int, counter: CompileCount
     contenders = {}
     results = {}
     m = counter.mark()
-    forms = [f for f in getattr(__import__("ftjax.sparse.conv", fromlist=["FORMS"]), "FORMS",
-                                ("im2col", "segment_sum")) if f != "auto"]
+    from ftjax.sparse.conv import FORMS
+
+    forms = [f for f in FORMS if f != "auto"] + ["submanifold"]
     out["forms"] = forms
     for form in forms:
         f = jax.jit(lambda x, w, t, form=form: api.conv(x, t, w, form))

@@ -20,7 +20,7 @@ import numpy as np
 from flax import nnx
 
 from ftjax.errors import InputError
-from ftjax.sparse.conv import FORMS, conv_pairs, conv_table, masked_batch_norm
+from ftjax.sparse.conv import FORMS, conv_pairs, conv_submanifold, conv_table, masked_batch_norm
 
 SKIP_FLAGS = {
     "s0": (0, 0, 0, 0, 0, 0), "s1": (1, 0, 0, 0, 0, 0), "s2": (1, 1, 0, 0, 0, 0),
@@ -156,8 +156,8 @@ class UNet(nnx.Module):
             return jax.nn.relu(b.norm(out, mask, train)) * mask[:, None].astype(out.dtype)
 
         m0 = geom.levels[0].mask
-        h = block(self.encoder[0], x, m0, conv_table(x.astype(jnp.float32), geom.subm,
-                                                      self.encoder[0].conv.kernel[...], form))
+        h = block(self.encoder[0], x, m0, conv_submanifold(x.astype(jnp.float32), geom.subm,
+                                                            self.encoder[0].conv.kernel[...], form))
         skips = [h]
         for l in range(1, L):
             b = self.encoder[l]

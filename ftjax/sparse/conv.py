@@ -99,6 +99,53 @@ def conv_table(x, table, weight, form: str = "auto"):
     return _message_conv(x, table, ks, weight, form == "segment_sum")
 
 
+@jax.custom_vjp
+def _subm_im2col(x, table, weight):
+    return _im2col_conv(x, table, weight)
+
+
+def _subm_im2col_fwd(x, table, weight):
+    return _im2col_conv(x, table, weight), (x, table, weight)
+
+
+def _subm_im2col_bwd(res, g):
+    x, table, weight = res
+    kk, cin, cout = weight.shape
+    # a submanifold map is symmetric: the pair (out q, in i, offset k) is the pair (out i, in q, offset 26 - k),
+    # so dx is the same convolution of g with the flipped, transposed kernel (gathers only, no scatter-add)
+    dx = _im2col_conv(g, table, jnp.transpose(weight[::-1], (0, 2, 1)))
+    xp = _pad_row(x)
+    gp = _pad_row(g)
+
+    def dw(t, rows):
+        return xp[t].reshape(t.shape[0], kk * cin).T @ gp[rows]
+
+    rows = jnp.arange(table.shape[0], dtype=jnp.int32)
+    chunk = chunk_rows(table.shape[0], kk * cin)
+    if chunk >= table.shape[0]:
+        d_w = dw(table, rows)
+    else:
+        n_pad = -(-table.shape[0] // chunk) * chunk
+        tp = jnp.concatenate([table, jnp.full((n_pad - table.shape[0], kk), x.shape[0], table.dtype)])
+        rp = jnp.concatenate([rows, jnp.full((n_pad - table.shape[0],), g.shape[0], jnp.int32)])
+        d_w = jnp.sum(jax.lax.map(lambda a: dw(*a), (tp.reshape(-1, chunk, kk), rp.reshape(-1, chunk))), axis=0)
+    return dx, None, d_w.reshape(kk, cin, cout)
+
+
+_subm_im2col.defvjp(_subm_im2col_fwd, _subm_im2col_bwd)
+
+
+def conv_submanifold(x, table, weight, form: str = "auto"):
+    """`conv_table` for a submanifold map (out and in sites the same, e.g. `Geometry.subm`), whose symmetry gives
+    the im2col form a backward pass of gathers: dx is the convolution of the output gradient with the flipped,
+    transposed kernel on the same table, dW is accumulated chunk by chunk. Equal to `conv_table` (tested)."""
+    if form == "auto":
+        form = "im2col" if weight.shape[1] <= weight.shape[2] else "weight_first"
+    if form == "im2col":
+        return _subm_im2col(x, table, weight)
+    return conv_table(x, table, weight, form)
+
+
 def conv_pairs(x, rows, ks, weight, form: str = "auto"):
     """Convolution over an (input row, offset) slot list, e.g. the transposed stride-2 map `up_rows`/`up_k`.
 

@@ -17,7 +17,7 @@ import pytest
 
 from ftjax.errors import InputError
 from ftjax.sparse import (OFFSETS, GeometrySpec, build_geometry, build_geometry_core, compact_rows, conv_pairs,
-                          conv_table, masked_batch_norm, spec_for)
+                          conv_submanifold, conv_table, masked_batch_norm, spec_for)
 
 TOL = 2e-5
 DN = ("NDHWC", "DHWIO", "NDHWC")
@@ -192,12 +192,15 @@ def test_gradients_equal_dense(case):
             k = k.at[dx + 1, dy + 1, dz + 1].set(w27[i])
         return k
 
-    for form in ("im2col", "segment_sum", "weight_first"):
+    for form in ("im2col", "segment_sum", "weight_first", "submanifold"):
         def sp_loss_sub(xx, ww):
+            if form == "submanifold":  # im2col with the symmetric custom backward pass
+                return jnp.sum(conv_submanifold(xx, geom.subm, ww, "im2col")[:n] * r0)
             return jnp.sum(conv_table(xx, geom.subm, ww, form)[:n] * r0)
 
         def sp_loss_down(xx, ww):
-            return jnp.sum(conv_table(xx, geom.down[0], ww, form)[jnp.asarray(np.flatnonzero(m1))] * r1)
+            f = "im2col" if form == "submanifold" else form
+            return jnp.sum(conv_table(xx, geom.down[0], ww, f)[jnp.asarray(np.flatnonzero(m1))] * r1)
 
         for sp, op, r, cs, org in ((sp_loss_sub, conv_same, r0, coords, d.origin),
                                    (sp_loss_down, conv_down, r1, c1, d.origin // 2)):
