@@ -4,4 +4,5 @@ from ftjax.sparse.geometry import (OFFSETS, Geometry, GeometryError, GeometrySpe
                                    build_geometry_core, compact_rows, grow_spec, row_bucket, spec_for)
 
 __all__ = ["OFFSETS", "Geometry", "GeometryError", "GeometrySpec", "Level", "build_geometry", "build_geometry_core",
-           "compact_rows", "conv_pairs", "conv_submanifold", "conv_table", "grow_spec", "masked_batch_norm", "row_bucket", "spec_for"]
+           "compact_rows", "conv_pairs", "conv_submanifold", "conv_table", "grow_spec", "masked_batch_norm",
+           "row_bucket", "spec_for"]

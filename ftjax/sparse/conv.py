@@ -14,10 +14,12 @@ compute `out[q] = sum over entries (q, in, k) of x[in] @ W[k]`, equal up to floa
 
 Both gathering forms run over chunks of output rows (`lax.map`, ~8 MB of gathered floats a chunk), so the
 gathered block is consumed from cache: on one 50k-voxel 32 -> 32 submanifold layer this took im2col's forward
-pass from 113 ms to 23 ms on the project's 2-core CPU. The cheaper form gathers fewer floats: im2col when C_in <= C_out, weight_first otherwise (`form="auto"`, the default, chosen by
-measurement on the CPU; `scripts/bench_unet.py` times every form). The transposed stride-2 conv has 8 slots per
-fine row, of which only the parity-matching ones exist, and its offset varies per row, so its im2col form first
-lays the slots out on 27 columns.
+pass from 113 ms to 23-30 ms on the project's 2-core CPU. The cheaper form gathers fewer floats: im2col when
+C_in <= C_out, weight_first otherwise (`form="auto"`, the default, chosen by measurement on the CPU;
+`scripts/bench_unet.py` times every form). `conv_submanifold` gives im2col on a submanifold map a backward pass
+of gathers (the map is symmetric), 64 ms instead of 163 ms forward+backward on that layer. The transposed
+stride-2 conv has 8 slots per fine row, of which only the parity-matching ones exist, and its offset varies per
+row, so its im2col form first lays the slots out on 27 columns.
 """
 from __future__ import annotations
 
@@ -43,9 +45,10 @@ def chunk_rows(n_out: int, width: int) -> int:
     return n_out if n_out <= c else c
 
 
-def _by_chunks(fn, chunk: int, tables, fills):
+def _by_chunks(fn, chunk: int, tables, fills, accumulate: bool = False):
     """fn(*table_chunks) over row chunks of the [N_out, ...] int tables (`lax.map`), concatenated back to N_out
-    rows; the last chunk is padded with rows of `fills` (one value per table) and the padding cut off."""
+    rows (or, with `accumulate`, summed over the chunks); the last chunk is padded with rows of `fills` (one value
+    per table), which must contribute nothing, and the padding cut off."""
     n_out = tables[0].shape[0]
     if chunk >= n_out:
         return fn(*tables)
@@ -56,6 +59,8 @@ def _by_chunks(fn, chunk: int, tables, fills):
         return jnp.concatenate([t, extra]).reshape((n_pad // chunk, chunk) + t.shape[1:])
 
     out = jax.lax.map(lambda ts: fn(*ts), tuple(pad(t, f) for t, f in zip(tables, fills)))
+    if accumulate:
+        return jnp.sum(out, axis=0)
     return out.reshape((n_pad,) + out.shape[2:])[:n_out]
 
 
@@ -117,18 +122,9 @@ def _subm_im2col_bwd(res, g):
     xp = _pad_row(x)
     gp = _pad_row(g)
 
-    def dw(t, rows):
-        return xp[t].reshape(t.shape[0], kk * cin).T @ gp[rows]
-
     rows = jnp.arange(table.shape[0], dtype=jnp.int32)
-    chunk = chunk_rows(table.shape[0], kk * cin)
-    if chunk >= table.shape[0]:
-        d_w = dw(table, rows)
-    else:
-        n_pad = -(-table.shape[0] // chunk) * chunk
-        tp = jnp.concatenate([table, jnp.full((n_pad - table.shape[0], kk), x.shape[0], table.dtype)])
-        rp = jnp.concatenate([rows, jnp.full((n_pad - table.shape[0],), g.shape[0], jnp.int32)])
-        d_w = jnp.sum(jax.lax.map(lambda a: dw(*a), (tp.reshape(-1, chunk, kk), rp.reshape(-1, chunk))), axis=0)
+    d_w = _by_chunks(lambda t, r: xp[t].reshape(t.shape[0], kk * cin).T @ gp[r], chunk_rows(table.shape[0], kk * cin),
+                     (table, rows), (x.shape[0], g.shape[0]), accumulate=True)
     return dx, None, d_w.reshape(kk, cin, cout)
 
 
