@@ -98,6 +98,18 @@ def test_load_ensemble_has_the_best_weights(run, small_config_path):
     for x, y in zip(jax.tree.leaves((ens.params, ens.stats)),
                     jax.tree.leaves((state["train"].best_params, state["train"].best_stats))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # and the restored ensemble predicts exactly what the trained state's best weights predict
+    from ftjax.models.ensemble import Ensemble
+    from ftjax.models.predict import predict
+
+    rng = np.random.default_rng(1)
+    keys = np.unique(rng.integers(0, 24, (600, 3)), axis=0).astype(np.int32)
+    feats = rng.normal(size=(len(keys), ens.cfg.in_features)).astype(np.float32)
+    trained = Ensemble(state["train"].best_params, state["train"].best_stats, cfg.model)
+    for rule in ("vote", "mean_prob"):
+        a, b = predict(ens, keys, feats, rule=rule), predict(trained, keys, feats, rule=rule)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
 
 
 def _feature_csv(path, make_scene, order=None, extra=True):
