@@ -35,11 +35,10 @@ def prob_colours(prob) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def predict_columns(columns, run_dir, rule: str = "vote", voxel_size: float | None = None, source: str = "input"):
-    """(prob [N] float64, var [N] float64, metadata) for named columns (x, y, z + the model's features)."""
+    """(prob [N] float32, var [N] float32, metadata) for named columns (x, y, z + the model's features)."""
     from ftjax.io.foresttrav_csv import columns_to_cloud
-    from ftjax.models.predict import all_member_probs
+    from ftjax.models.predict import predict
     from ftjax.train.checkpoint import load_ensemble, scalers_from_meta
-    from ftjax.train.loop import combine_probs
 
     if rule not in ("vote", "mean_prob"):
         raise InputError(f"--rule must be 'vote' or 'mean_prob', got {rule!r}")
@@ -64,9 +63,8 @@ def predict_columns(columns, run_dir, rule: str = "vote", voxel_size: float | No
     scalers = scalers_from_meta(meta)
     mean = np.stack([np.asarray(s.mean_, np.float64) for s in scalers])
     scale = np.stack([np.asarray(s.scale_, np.float64) for s in scalers])
-    # each member's scaler folded into its first layer: one shared input, one vmapped pass
-    probs = all_member_probs(ens, keys, np.asarray(cloud.features, np.float64), scalers=(mean, scale))
-    prob, var = combine_probs(probs, rule)
+    # each member's scaler folded into its first layer: one shared input for all members
+    prob, var = predict(ens, keys, np.asarray(cloud.features, np.float64), rule, scalers=(mean, scale))
     return prob, var, meta
 
 

@@ -58,18 +58,25 @@ def _init_one(cfg: UNetConfig, key):
     return params, stats
 
 
-def member_keys(seed: int, members: int):
-    """The members' initialisation keys: fold_in(key(seed), e) for e = 0..E-1, so member e's weights do not
-    depend on how many members are trained beside it."""
+def member_keys(seed: int, members):
+    """The members' initialisation keys: fold_in(key(seed), e) for every member id e (`members`: a count E, for
+    ids 0..E-1, or the ids themselves), so member e's weights do not depend on which members train beside it."""
+    ids = range(members) if isinstance(members, int) else members
     base = jax.random.key(int(seed))
-    return jnp.stack([jax.random.fold_in(base, e) for e in range(members)])
+    return jnp.stack([jax.random.fold_in(base, int(e)) for e in ids])
+
+
+@lru_cache(maxsize=32)
+def _init_fn(cfg: UNetConfig):
+    """The jitted, vmapped initialiser of one config (cached: one compile per config and member count)."""
+    return jax.jit(jax.vmap(partial(_init_one, cfg)))
 
 
 def init_ensemble(cfg: UNetConfig, members: int = 10, seed: int = 0, keys=None) -> Ensemble:
     """E freshly initialised members (TorchSparse init). keys: [E] PRNG keys (default `member_keys(seed, E)`)."""
     if keys is None:
         keys = member_keys(seed, members)
-    params, stats = jax.jit(jax.vmap(partial(_init_one, cfg)))(keys)
+    params, stats = _init_fn(cfg)(keys)
     return Ensemble(params, stats, cfg)
 
 

@@ -111,7 +111,8 @@ def load_training_data(data_dir, cfg) -> TrainingData:
         raise InputError(f"{folder}: the training scenes {[s.scene for s in train_scenes]} have no labelled voxels "
                          f"(label 0 or 1); label the data first (ftjax dataset / ftjax.labels)")
     cubes = cut_scenes(train_scenes, rule=cfg.cube_rule, min_count=cfg.min_cube_count)
-    cubes = [c for c in cubes if np.any(_scene(train_scenes, c.scene).labels[c.indices] >= 0)]
+    by_id = {s.scene: s for s in train_scenes}
+    cubes = [c for c in cubes if np.any(by_id[c.scene].labels[c.indices] >= 0)]
     if len(cubes) < cfg.folds:
         raise InputError(f"{folder}: {len(cubes)} cubes with labelled voxels (more than {cfg.min_cube_count} voxels "
                          f"each) cannot make {cfg.folds} folds; lower min_cube_count, members or n_splits, or add "
@@ -121,9 +122,3 @@ def load_training_data(data_dir, cfg) -> TrainingData:
     fp = [[p.name, p.stat().st_size] for _, _, p in files]
     return TrainingData(folder, scenes, tuple(test), cubes, splits, folds, fp)
 
-
-def _scene(scenes, sid):
-    for s in scenes:
-        if s.scene == sid:
-            return s
-    raise KeyError(sid)

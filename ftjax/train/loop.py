@@ -44,7 +44,7 @@ MAX_GROWS = 16
 # ----------------------------------------------------------------------------------------------------------------
 def member_seed(seed: int, member: int, stream: int) -> int:
     """A 31-bit seed for (run seed, member id, stream): stream 1 the augmentation key, 2 + epoch the batch order
-    (initialisation uses `init_keys`). Member e of a run with seed s gets the same numbers whatever the ensemble
+    (initialisation uses `ftjax.models.ensemble.member_keys`). Member e of a run with seed s gets the same numbers whatever the ensemble
     size."""
     return int(np.random.SeedSequence([int(seed), int(member), int(stream)]).generate_state(1)[0]) & 0x7FFFFFFF
 
@@ -121,12 +121,6 @@ def make_optimizer(lr, weight_decay):
     return optax.chain(optax.add_decayed_weights(weight_decay), optax.adam(lr))
 
 
-def init_keys(seed: int, member_ids):
-    """[E] initialisation keys: fold_in(key(seed), e), `ftjax.models.ensemble.member_keys`' rule, for any ids."""
-    base = jax.random.key(int(seed))
-    return jnp.stack([jax.random.fold_in(base, int(m)) for m in member_ids])
-
-
 @functools.lru_cache(maxsize=None)
 def _init_fn(model_cfg):
     """Jitted init keys [E] -> (params, stats, opt_state), cached per model, so a process initialises every run
@@ -145,8 +139,10 @@ def _init_fn(model_cfg):
 def init_train_state(cfg, member_ids) -> TrainState:
     """Fresh state for the members `member_ids` (their init and augmentation seeds derive from cfg.seed and the
     id, so member e is the same network whether it trains alone or beside others)."""
+    from ftjax.models.ensemble import member_keys
+
     ids = [int(m) for m in member_ids]
-    params, stats, opt = _init_fn(cfg.model)(init_keys(cfg.seed, ids))
+    params, stats, opt = _init_fn(cfg.model)(member_keys(cfg.seed, ids))
     keys = jnp.stack([jax.random.PRNGKey(member_seed(cfg.seed, m, 1)) for m in ids]).astype(jnp.uint32)
     copy = functools.partial(jax.tree.map, lambda a: jnp.array(a, copy=True))
     return TrainState(params, stats, opt, copy(params), copy(stats), keys, cfg.model)
@@ -230,9 +226,7 @@ def _train_step_fn(model_cfg, augment, class_weights: tuple, axis: str):
         geom = build_geometry_core(coords, bidx, mask, spec)
 
         def loss_fn(p):
-            # fresh Variable objects at this trace level: nnx refuses to update BatchStats created outside grad
-            s_in = jax.tree.map(lambda a: a, stats)
-            logits, new_stats = forward(model_cfg, p, s_in, geom, feats, True)
+            logits, new_stats = forward(model_cfg, p, stats, geom, feats, True)
             s, w = weighted_ce(logits, labels, mask, cw)
             return s / jnp.maximum(w, jnp.float32(1e-12)), (new_stats, w)
 
