@@ -18,12 +18,12 @@ What it measures (every timed row after warm-up; no timed row ever comes from a 
   prebuilt); voxels per level; FLOPs; compile counts (jax.monitoring backend compiles) for warm-up and timed.
 * Cold start: a fresh process without any persistent compilation cache: imports, init, geometry, first pass.
 * References in one process, interleaved in rounds: one submanifold 3x3x3 layer 32->32 on ~50k voxels of the
-  same map (ftjax conv_table im2col, segment_sum and weight_first, fwd and fwd+bwd; spconv SubMConv3d with 1 torch thread,
-  checked numerically against ftjax), dense 3D conv over the bounding grid (XLA conv_general_dilated, torch
+  same map (ftjax conv_table im2col, segment_sum and weight_first, conv_submanifold, fwd and fwd+bwd; spconv
+  SubMConv3d with 1 torch thread, checked numerically against ftjax), dense 3D conv over the bounding grid (XLA conv_general_dilated, torch
   conv3d), and the U-Net's first two layers sparse vs dense.
 * Training: ftjax.train's E-member step (augment, compact, geometry, fwd+bwd, Adam) on 3.2 m cubes of the same
   map, 1 member at batch 64 and the 10-member step at a batch that fits memory and time; each in a
-  fresh process (a plain optax step in this script stands in when ftjax.train is missing).
+  fresh process.
 * Machine facts: versions, devices, cores, load average before/after, a 2048^3 f32 matmul probe before/after,
   peak RSS (VmHWM) of this process and of the children.
 
@@ -819,19 +819,8 @@ def _train_child(spec_json: str) -> None:
     out["cube_capacity"] = int(batches[0].capacity)
     out["rows_per_member_step"] = int(max(b.mask.sum() for b in batches))
     out["rss_before_mib"] = rss_mib()
-    impl = a.get("impl", "auto")
-    step = None
-    if impl in ("auto", "ftjax.train"):
-        try:
-            step, desc = _ftjax_train_step(a, batches)
-            out["impl"] = desc
-        except Exception as e:  # noqa: BLE001
-            if impl != "auto":
-                raise
-            out["ftjax_train_error"] = f"{type(e).__name__}: {e}"[:400]
-    if step is None:
-        step, desc = _plain_train_step(a, batches)
-        out["impl"] = desc
+    step, desc = _ftjax_train_step(a, batches)
+    out["impl"] = desc
     m = counter.mark()
     t0 = time.perf_counter()
     loss = step()
@@ -880,83 +869,9 @@ def _ftjax_train_step(a, batches):
     return step, "ftjax.train.loop.Trainer.train_step (augmentation on, members by member_axis())"
 
 
-def _plain_train_step(a, batches):
-    """A plain optax step on `ftjax.models.ensemble.forward` (--quick's default: one compile): compact rows ->
-    build_geometry_core -> forward(train=True) -> masked CE -> Adam; vmapped over members. No augmentation."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-
-    api = Api()
-    cfg = api.UNetConfig(**a["model"])
-    E, B = a["members"], a["batch"]
-    ens = api.init_ensemble(cfg, E, 0)
-    first = api.forward_first_arg(ens)
-    fwd = api.ens_mod.forward
-    sparse = api.sparse
-    flat = []
-    for b in batches:
-        msk = np.asarray(b.mask).reshape(-1)
-        coords = np.asarray(b.coords).reshape(-1, 3)[msk]
-        bid = np.broadcast_to(np.arange(B, dtype=np.int32)[:, None], b.mask.shape).reshape(-1)[msk]
-        flat.append((coords, bid, np.asarray(b.features).reshape(-1, b.features.shape[-1])[msk],
-                     np.asarray(b.labels).reshape(-1)[msk]))
-    # one spec that holds every member's batch: grown per member by the host driver, then the max
-    specs = []
-    for coords, bid, _, _ in flat:
-        out = sparse.build_geometry(coords, bid, cfg.levels)
-        specs.append(out[1])
-    cap0 = max(s.capacities[0] for s in specs)
-    spec = sparse.GeometrySpec(cfg.levels, tuple([cap0] + [max(s.capacities[l] for s in specs)
-                                                         for l in range(1, cfg.levels)]),
-                               tuple(max(s.grid_cells[l] for s in specs) for l in range(cfg.levels)), B)
-    arr = {k: [] for k in ("c", "b", "m", "x", "y")}
-    for coords, bid, x, y in flat:
-        pc, pb, pm, px = pad_input(cap0, coords, x)
-        pb[:len(bid)] = bid
-        py = np.full(cap0, -1, np.int32)
-        py[:len(y)] = y
-        for k, v in zip("cbmxy", (pc, pb, pm, px, py)):
-            arr[k].append(v)
-    arr = {k: jnp.asarray(np.stack(v)) for k, v in arr.items()}
-    tx = optax.chain(optax.add_decayed_weights(9e-4), optax.adam(1e-4))
-
-    def member(params, stats, opt, c, b, m, x, y):
-        geom = sparse.build_geometry_core(c, b, m, spec)
-
-        def loss_fn(p):
-            # fresh Variable objects inside the grad trace: nnx.merge reuses the State's BatchStat objects, and
-            # train mode writes them (TraceContextError when they come from outside the differentiated fn)
-            logits, new_stats = fwd(first, p, jax.tree.map(lambda a: a, stats), geom, x, True)
-            logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
-            yy = jnp.clip(y, 0, 1)
-            nll = -jnp.take_along_axis(logp, yy[:, None], axis=1)[:, 0]
-            w = (m & (y >= 0)).astype(jnp.float32)
-            return jnp.sum(w * nll) / jnp.maximum(jnp.sum(w), 1.0), new_stats
-
-        (loss, new_stats), g = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        upd, opt = tx.update(g, opt, params)
-        return optax.apply_updates(params, upd), new_stats, opt, loss, geom.error
-
-    step_j = jax.jit(jax.vmap(member))
-    state = {"p": ens.params, "s": ens.stats, "o": jax.vmap(tx.init)(ens.params)}
-
-    def step():
-        p, s, o, loss, err = step_j(state["p"], state["s"], state["o"], arr["c"], arr["b"], arr["m"], arr["x"],
-                                    arr["y"])
-        loss = np.asarray(loss)
-        if int(np.asarray(err).max()) != 0:
-            raise RuntimeError("geometry overflow in the plain train step")
-        state.update(p=p, s=s, o=o)
-        return loss
-
-    return step, "script's plain optax step (no augmentation; geometry in the step; vmapped over members)"
-
-
-def run_train_child(scene_path: Path, members: int, batch: int, steps: int, model: dict, timeout: float,
-                    impl: str = "auto") -> dict:
+def run_train_child(scene_path: Path, members: int, batch: int, steps: int, model: dict, timeout: float) -> dict:
     spec = json.dumps({"scene": str(scene_path), "members": members, "batch": batch, "steps": steps,
-                       "model": model, "impl": impl})
+                       "model": model})
     t0 = time.perf_counter()
     try:
         r = subprocess.run([sys.executable, os.path.abspath(__file__), "--_train", spec], capture_output=True,
@@ -1056,10 +971,6 @@ def parse_args(argv=None):
     ap.add_argument("--layer-voxels", type=int, default=None, help="single-layer benchmark size (default 50000)")
     ap.add_argument("--train-batch", type=int, default=None, help="cubes per member step (default 64)")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: maps,cold,layer,first,train")
-    ap.add_argument("--train-impl", choices=("auto", "ftjax.train", "plain"), default=None,
-                    help="train step: ftjax.train's Trainer (auto: when importable; full-run default) or this "
-                         "script's plain optax step (--quick default: one compile instead of the Trainer's "
-                         "compile-per-spec-growth)")
     ap.add_argument("--cpu-devices", type=int, default=None,
                     help="JAX CPU devices (default: as the CLI, ftjax.runtime.configure_cpu(); sets "
                          "FTJAX_CPU_DEVICES for this process and its children)")
@@ -1186,8 +1097,7 @@ def main(argv=None) -> None:
     if "train" not in skip:
         path = Path(info["cache_file"])
         steps = 2 if quick else 3
-        impl = args.train_impl or ("plain" if quick else "auto")
-        r1 = run_train_child(path, 1, train_b, steps, cfg_dict, timeout=480, impl=impl)
+        r1 = run_train_child(path, 1, train_b, steps, cfg_dict, timeout=480)
         r1["load_average_after"] = loadavg()
         log(f"train 1 member: {r1.get('step_ms')} {r1.get('error', '')}")
         res["train_member1"] = r1
@@ -1224,7 +1134,7 @@ def main(argv=None) -> None:
                 b10 //= 2
             est["batch_chosen"] = b10
             res["train_ensemble_batch_choice"] = est
-            r10 = run_train_child(path, args.members, b10, 2, cfg_dict, timeout=600, impl=impl)
+            r10 = run_train_child(path, args.members, b10, 2, cfg_dict, timeout=600)
             r10["load_average_after"] = loadavg()
             log(f"train {args.members} members: {r10.get('step_ms')} {r10.get('error', '')}")
             res["train_ensemble"] = r10
